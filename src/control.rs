@@ -178,30 +178,6 @@ impl Controller {
     }
 }
 
-/// The first step at which any scenario of any intruder comes within
-/// `threshold` of the own nominal plan: `(intruder, step, distance)`. This is
-/// what a conflict is: the daemon takes control on one, and evaluations count
-/// it as an alert.
-pub fn first_conflict(
-    nominal: &Plan,
-    sets: &[ScenarioSet],
-    threshold: f64,
-) -> Option<(usize, usize, f64)> {
-    for k in 1..nominal.states.len() {
-        let p = nominal.states[k].position();
-        for (i, set) in sets.iter().enumerate() {
-            if k > set.tree().horizon() {
-                continue;
-            }
-            let d = set.min_distance_at(k, p);
-            if d < threshold {
-                return Some((i, k, d));
-            }
-        }
-    }
-    None
-}
-
 /// The mission flown as chained Dubins paths at top speed from `start`
 /// through `targets`: `steps` inputs, straight on after the last target.
 pub fn nominal_plan(

@@ -18,8 +18,13 @@
 //! horizon (the paper's constant `v`). A waypoint the intruder is about to
 //! pass but has drifted beside would need a full loop to be flown exactly;
 //! real aircraft accept it and go on, so a waypoint already passed or within
-//! the acceptance radius is dropped, and a waypoint closer than two turn
-//! radii whose pose path would loop is approached as a point target instead.
+//! the acceptance radius is dropped, a waypoint closer than two turn radii
+//! whose pose path would loop is approached as a point target instead, and
+//! one that even the point path reaches only by a loop (it lies inside the
+//! turn circle) is flown by: the prediction goes on to the next waypoint, or
+//! straight on when it was the last. Predicting the loop instead made the
+//! scenario tree see a kilometre-wide manoeuvre that never comes, and lose
+//! separation in 7 of 1 000 encounters within the model.
 
 use crate::dubins::{DubinsError, DubinsPath, turn_rate_schedule};
 use crate::model::{Point, State};
@@ -120,34 +125,40 @@ impl Predictor {
             }
             Intent::None => 0,
             Intent::Next(p) => {
-                if (p - state.position()).norm() > accept {
-                    self.paths.push(DubinsPath::to_point(state, *p, radius)?);
+                if (p - state.position()).norm() > accept
+                    && let Some(path) = first_leg(state, State::new(p.x, p.y, f64::NAN), radius)?
+                {
+                    self.paths.push(path);
                     1
                 } else {
                     0
                 }
             }
             Intent::Route(wps) => {
-                let first = wps
-                    .iter()
-                    .position(|w| !passed(&state, w.position(), accept, radius))
-                    .unwrap_or(wps.len());
-                let remaining = &wps[first..];
                 let mut from = state;
-                for (i, wp) in remaining.iter().enumerate() {
-                    let path = if i == 0 {
-                        first_leg(state, *wp, radius)?
-                    } else {
-                        DubinsPath::shortest(from, *wp, radius)?
-                    };
-                    from = path.end();
-                    self.paths.push(path);
-                    // Paths beyond the horizon do not change the schedule.
-                    if self.total_length() > speed * dt * steps as f64 {
+                let mut remaining: &[State] = &[];
+                for (i, wp) in wps.iter().enumerate() {
+                    if passed(&state, wp.position(), accept, radius) {
+                        continue;
+                    }
+                    // A waypoint reachable only by a loop is flown by.
+                    if let Some(path) = first_leg(state, *wp, radius)? {
+                        remaining = &wps[i + 1..];
+                        from = path.end();
+                        self.paths.push(path);
                         break;
                     }
                 }
-                remaining.len()
+                let ahead = remaining.len() + usize::from(!self.paths.is_empty());
+                for wp in remaining {
+                    if self.total_length() > speed * dt * steps as f64 {
+                        break;
+                    }
+                    let path = DubinsPath::shortest(from, *wp, radius)?;
+                    from = path.end();
+                    self.paths.push(path);
+                }
+                ahead
             }
         };
         turn_rate_schedule(&self.paths, speed, dt, steps, out)?;
@@ -159,16 +170,24 @@ impl Predictor {
     }
 }
 
-/// The path to the first waypoint still ahead: the pose path, unless the
-/// waypoint is close and the pose path would loop, then the point path.
-fn first_leg(state: State, wp: State, radius: f64) -> Result<DubinsPath, DubinsError> {
-    let pose = DubinsPath::shortest(state, wp, radius)?;
+/// The path from the aircraft to the first waypoint still ahead (a NaN
+/// heading asks for the point path only): the pose path, unless the waypoint
+/// is close and the pose path would loop, then the point path; `None` when
+/// that loops too, because the aircraft has drifted beside a waypoint it is
+/// about to reach (inside its turn circle). A real aircraft, and the
+/// open-loop schedule the simulator flies, goes on past it rather than
+/// circling back, so the caller treats it as flown by.
+fn first_leg(state: State, wp: State, radius: f64) -> Result<Option<DubinsPath>, DubinsError> {
     let dist = (wp.position() - state.position()).norm();
-    if dist < 2.0 * radius && pose.length() > dist + PI * radius {
-        DubinsPath::to_point(state, wp.position(), radius)
-    } else {
-        Ok(pose)
+    let loops = |p: &DubinsPath| dist < 2.0 * radius && p.length() > dist + PI * radius;
+    if wp.heading.is_finite() {
+        let pose = DubinsPath::shortest(state, wp, radius)?;
+        if !loops(&pose) {
+            return Ok(Some(pose));
+        }
     }
+    let point = DubinsPath::to_point(state, wp.position(), radius)?;
+    Ok((!loops(&point)).then_some(point))
 }
 
 /// A waypoint is passed when within the acceptance radius, or behind the
@@ -268,6 +287,37 @@ mod tests {
         let r = predict_turn_rates(s0, 10.0, 0.07, &Intent::Route(wps), 1.0, 40).unwrap();
         let total_turn: f64 = r.iter().map(|u| u.abs()).sum();
         assert!(total_turn < 0.5, "no loop: total turning {total_turn}");
+    }
+
+    #[test]
+    fn a_waypoint_inside_the_turn_circle_is_flown_by() {
+        // Generated within-model encounter 450 at t = 50 s: 15 m/s, 0.06 rad/s
+        // (radius 250 m), 90 m short of its waypoint and 14 deg off the
+        // bearing to it. Both the pose path and the point path to that
+        // waypoint are loops of about a kilometre and a half; the simulated
+        // intruder (and a real one) finishes its turn onto the next leg.
+        let s0 = State::new(-161.99, -601.19, 154.725f64.to_radians());
+        let wps = vec![
+            State::new(-232.44, -543.62, 133.175f64.to_radians()),
+            State::new(-1829.87, 1158.94, 133.175f64.to_radians()),
+        ];
+        let (v, u_max) = (14.964, 3.4385f64.to_radians());
+        let r = predict_turn_rates(s0, v, u_max, &Intent::Route(wps.clone()), 1.0, 30).unwrap();
+        let total_turn: f64 = r.iter().map(|u| u.abs()).sum();
+        assert!(total_turn < 0.6, "no loop: total turning {total_turn} rad");
+        // It ends on the leg to the last waypoint, heading along it.
+        let end = *roll(s0, v, &r).last().unwrap();
+        let leg = wps[1].position() - wps[0].position();
+        let off = (end.position() - wps[0].position())
+            .perp(&leg.normalize())
+            .abs();
+        assert!(off < 40.0, "{off} m off the leg");
+        assert!(wrap_angle(end.heading - wps[1].heading).abs() < 0.05);
+
+        // Only the next waypoint shared, and inside the turn circle: straight on.
+        let next = Intent::Next(wps[0].position());
+        let r = predict_turn_rates(s0, v, u_max, &next, 1.0, 30).unwrap();
+        assert!(r.iter().all(|&u| u == 0.0), "{r:?}");
     }
 
     #[test]

@@ -18,8 +18,9 @@
 
 use crate::baseline::Perpendicular;
 use crate::config::{ControllerConfig, Variant};
-use crate::control::{Controller, Observation, first_conflict, nominal_plan};
+use crate::control::{Controller, Observation, nominal_plan};
 use crate::encounter::{Encounter, IntentKind};
+use crate::guidance::conflict::{assess, nominal_path};
 use crate::model::{self, Input, State};
 use crate::mpc::{SolveReport, SolveStatus};
 use crate::prediction::{Intent, PredictionError, predict_turn_rates};
@@ -513,15 +514,18 @@ impl Simulation {
                     .map(Controller::scenario_sets)
                     .unwrap_or_default(),
             };
-            let nominal = nominal_plan(
+            let nominal = nominal_path(
                 own,
+                self.last_speed,
                 &self.targets[self.wp..],
                 &self.limits,
                 self.dt,
                 self.horizon,
             );
-            if let Ok(nominal) = nominal
-                && first_conflict(&nominal, sets, self.conflict_threshold).is_some()
+            if assess(&nominal, sets, self.conflict_threshold, self.dt)
+                .conflicts()
+                .next()
+                .is_some()
             {
                 self.conflict_steps += 1;
                 self.first_conflict_s.get_or_insert(t);

@@ -5,6 +5,9 @@ use intentcas::config::{Config, ControllerConfig, Variant};
 use intentcas::encounter::{Encounter, IntentKind};
 use std::path::{Path, PathBuf};
 
+#[path = "support/shared.rs"]
+mod shared;
+
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
@@ -65,11 +68,9 @@ fn every_scenario_loads_with_its_controller() {
 
 #[test]
 fn scenarios_are_unchanged_copies_of_the_public_encounters() {
-    let shared = root().join("../shared/encounters");
-    if !shared.is_dir() {
-        eprintln!("skipped: {} is absent", shared.display());
+    let Some(shared) = shared::path("encounters") else {
         return;
-    }
+    };
     for file in toml_files(&shared) {
         let name = file.file_name().unwrap();
         let copy = root().join("config/scenarios").join(name);

@@ -11,10 +11,8 @@ use std::f64::consts::TAU;
 use intentcas::dubins::{DubinsPath, Word};
 use intentcas::model::State;
 
-const DATA: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/../shared/reference-data/dubins/andrewwalker_montecarlo_vectors.csv"
-);
+#[path = "support/shared.rs"]
+mod shared;
 
 /// The reference's word in our naming: letters swapped.
 fn our_word(theirs: &str) -> Word {
@@ -37,10 +35,11 @@ fn arc_diff(a: f64, b: f64) -> f64 {
 
 #[test]
 fn walker_montecarlo_vectors() {
-    let Ok(text) = std::fs::read_to_string(DATA) else {
-        println!("reference data {DATA} not found; skipping");
+    let Some(data) = shared::path("reference-data/dubins/andrewwalker_montecarlo_vectors.csv")
+    else {
         return;
     };
+    let text = std::fs::read_to_string(&data).unwrap_or_else(|e| panic!("{}: {e}", data.display()));
     let mut lines = text.lines();
     let header = lines.next().expect("empty reference file");
     assert_eq!(

@@ -10,22 +10,15 @@ use intentcas::import::table::{StateRow, parse_state_table};
 use intentcas::import::{MIN_TURN_RATE_DPS, Recording, Source, import_file, import_to_dir};
 use std::path::{Path, PathBuf};
 
-const DATA: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/../shared/reference-data/encounters"
-);
+#[path = "support/shared.rs"]
+mod shared;
+
 const FT: f64 = 0.3048;
 const NMI: f64 = 1852.0;
 
 /// The data folder `sub`, or `None` (with a message) when it is absent.
 fn data(sub: &str) -> Option<PathBuf> {
-    let dir = Path::new(DATA).join(sub);
-    if dir.is_dir() {
-        Some(dir)
-    } else {
-        eprintln!("skipping: reference data {} not found", dir.display());
-        None
-    }
+    shared::path(&format!("reference-data/encounters/{sub}"))
 }
 
 fn files(dir: &Path, ext: &str) -> Vec<PathBuf> {

@@ -29,12 +29,8 @@ use intentcas::tlog::{TIMESTAMP_LEN, TlogReader};
 
 mod flight;
 
-fn reference_dir() -> PathBuf {
-    PathBuf::from(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../shared/reference-data/tlogs"
-    ))
-}
+#[path = "support/shared.rs"]
+mod shared;
 
 fn temp_dir(name: &str) -> PathBuf {
     let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("replay-{name}"));
@@ -64,11 +60,9 @@ struct Summary {
 
 #[test]
 fn reference_logs_have_nothing_to_avoid() {
-    let dir = reference_dir();
-    if !dir.is_dir() {
-        eprintln!("skipping: no reference tlogs at {}", dir.display());
+    let Some(dir) = shared::path("reference-data/tlogs") else {
         return;
-    }
+    };
     let mut logs: Vec<PathBuf> = std::fs::read_dir(&dir)
         .unwrap()
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -230,11 +224,9 @@ fn reference_logs_have_nothing_to_avoid() {
 
 #[test]
 fn the_dronekit_log_is_a_real_copter_flight_cut_short() {
-    let log = reference_dir().join("dronekit_flight_replay.tlog");
-    if !log.is_file() {
-        eprintln!("skipping: {} absent", log.display());
+    let Some(log) = shared::path("reference-data/tlogs/dronekit_flight_replay.tlog") else {
         return;
-    }
+    };
     let r = analyse(&log, &Config::default());
     assert_eq!(r.frames.truncated_tail, 19);
     assert_eq!(r.frames.bad_crc, 1314);

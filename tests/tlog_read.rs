@@ -15,12 +15,8 @@ use intentcas::tlog::{TIMESTAMP_LEN, TlogEntry, TlogReader, TlogStats, TlogWrite
 use mavlink::{MAVLinkV2MessageRaw, Message, SigningConfig, SigningData};
 use rand::{RngExt, SeedableRng};
 
-fn reference_dir() -> PathBuf {
-    PathBuf::from(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../shared/reference-data/tlogs"
-    ))
-}
+#[path = "support/shared.rs"]
+mod shared;
 
 /// What pymavlink read in one log.
 #[derive(serde::Deserialize)]
@@ -54,11 +50,9 @@ fn read(path: &Path) -> (Vec<TlogEntry>, TlogStats) {
 
 #[test]
 fn reference_logs_read_as_pymavlink_reads_them() {
-    let dir = reference_dir();
-    if !dir.is_dir() {
-        eprintln!("skipping: no reference tlogs at {}", dir.display());
+    let Some(dir) = shared::path("reference-data/tlogs") else {
         return;
-    }
+    };
     let mut logs: Vec<PathBuf> = std::fs::read_dir(&dir)
         .unwrap()
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -142,11 +136,9 @@ fn reference_logs_read_as_pymavlink_reads_them() {
 
 #[test]
 fn the_rust_mavlink_log_gives_1426_frames() {
-    let log = reference_dir().join("rust_mavlink_log.tlog");
-    if !log.is_file() {
-        eprintln!("skipping: {} absent", log.display());
+    let Some(log) = shared::path("reference-data/tlogs/rust_mavlink_log.tlog") else {
         return;
-    }
+    };
     let (_, stats) = read(&log);
     assert_eq!(stats.frames_read, 1426);
     assert_eq!(stats.frames_dropped(), 0);
@@ -154,11 +146,9 @@ fn the_rust_mavlink_log_gives_1426_frames() {
 
 #[test]
 fn the_dronekit_log_ends_in_a_truncated_frame() {
-    let log = reference_dir().join("dronekit_flight_replay.tlog");
-    if !log.is_file() {
-        eprintln!("skipping: {} absent", log.display());
+    let Some(log) = shared::path("reference-data/tlogs/dronekit_flight_replay.tlog") else {
         return;
-    }
+    };
     let (_, stats) = read(&log);
     // 8 timestamp bytes and the first 11 bytes of a MAVLink 1 frame.
     assert_eq!(stats.truncated_tail, 19);

@@ -163,6 +163,7 @@ pub struct Pipeline {
     engagements: Vec<Engagement>,
     solve_ms: Samples,
     statuses: StatusCounts,
+    prediction_fallbacks: u64,
     last_step_ms: u64,
 }
 
@@ -198,6 +199,7 @@ impl Pipeline {
             engagements: Vec::new(),
             solve_ms: Samples::default(),
             statuses: StatusCounts::default(),
+            prediction_fallbacks: 0,
             last_step_ms: 0,
         }
     }
@@ -367,6 +369,7 @@ impl Pipeline {
             self.solves += 1;
             self.solve_ms.push(d.report.wall_ms);
             self.statuses.add(d.report.status);
+            self.prediction_fallbacks += d.prediction_fallbacks as u64;
         }
         let mut out = self.guidance.on_control_step(
             &request.snapshot,
@@ -488,6 +491,7 @@ impl Pipeline {
             engagements: self.engagements.clone(),
             solve_ms: self.solve_ms.percentiles(),
             statuses: self.statuses,
+            prediction_fallbacks: self.prediction_fallbacks,
             rejected,
             rejected_total: rejected.total(),
             tracks: self.world.traffic().len(),

@@ -85,6 +85,9 @@ pub struct DaemonReport {
     pub solve_ms: Percentiles,
     /// Solves by status.
     pub statuses: StatusCounts,
+    /// Intruders whose intent could not be predicted at a solve (a broken
+    /// state or route) and were flown straight instead.
+    pub prediction_fallbacks: u64,
     /// Reports refused, by reason.
     pub rejected: RejectCounts,
     /// All refused reports.
