@@ -72,3 +72,45 @@ fn metrics_say_what_the_runs_did() {
     assert!(none.path_overhead_mean.unwrap().abs() < 1e-9);
     assert!(tree.path_overhead_mean.unwrap() > 0.0);
 }
+
+#[test]
+fn tree_keeps_rho_where_a_looping_prediction_lost_it() {
+    // The seven encounters of the README's within-model set (seed 1) in which
+    // `tree` lost separation while the prediction sent an intruder drifted
+    // beside its waypoint round a loop (97-144 m at rho 150). Flown as
+    // `intentcas evaluate` flies them: same files, same seeds.
+    let d = intentcas::generate::Distributions::load(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config/evaluation/within-model.toml"
+    ))
+    .unwrap();
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("evaluate-looping-prediction");
+    std::fs::create_dir_all(&dir).unwrap();
+    let files: Vec<PathBuf> = [150, 163, 246, 368, 443, 450, 836]
+        .into_iter()
+        .map(|i| {
+            let mut e = intentcas::generate::generate(&d, 1, i).unwrap().encounter;
+            e.rho_m = 150.0;
+            let path = dir.join(intentcas::generate::file_name(i));
+            e.save(&path).unwrap();
+            path
+        })
+        .collect();
+    let opts = EvaluateOptions {
+        variants: vec![Variant::Tree],
+        jobs: 2,
+        shard: None,
+        base: ControllerConfig::default(),
+    };
+    let e = evaluate::evaluate(&files, &opts, &indicatif::ProgressBar::hidden()).unwrap();
+    for r in &e.rows {
+        assert_eq!(r.rho_m, 150.0);
+        assert!(
+            r.min_separation_m >= r.rho_m,
+            "{} {:.1} m",
+            r.encounter,
+            r.min_separation_m
+        );
+    }
+    assert_eq!(e.rows.len(), 7);
+}
