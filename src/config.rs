@@ -662,6 +662,10 @@ pub struct TrafficConfig {
     pub speed_ceiling_mps: f64,
     /// Bound of the turn-rate disturbance on traffic, deg/s.
     pub disturbance_dps: f64,
+    /// The own transponder's 24-bit ICAO address: ADS-B reports carrying it
+    /// are the own aircraft heard through its own receiver, not traffic (as
+    /// ArduPilot's `ADSB_ICAO_ID`). Unset: no report is taken for our own.
+    pub own_icao: Option<u32>,
 }
 
 impl Default for TrafficConfig {
@@ -674,6 +678,7 @@ impl Default for TrafficConfig {
             max_threats: DEFAULT_MAX_THREATS,
             speed_ceiling_mps: DEFAULT_SPEED_CEILING_MPS,
             disturbance_dps: DEFAULT_DISTURBANCE_DPS,
+            own_icao: None,
         }
     }
 }
@@ -701,6 +706,16 @@ impl TrafficConfig {
                 format!(
                     "traffic.speed_ceiling_mps must be >= traffic.assumed_speed_mps ({} < {})",
                     self.speed_ceiling_mps, self.assumed_speed_mps
+                ),
+            ));
+        }
+        if let Some(icao) = self.own_icao
+            && !(1..=0xFF_FFFF).contains(&icao)
+        {
+            return Err(ConfigError::invalid(
+                "traffic.own_icao",
+                format!(
+                    "traffic.own_icao must be a 24-bit address from 0x000001 to 0xFFFFFF (got {icao:#x})"
                 ),
             ));
         }

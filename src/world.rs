@@ -90,9 +90,6 @@ pub const GEOID_MARGIN_M: f64 = 110.0;
 pub const MIN_OBSERVED_SPEED_MPS: f64 = 0.5;
 /// Most MAVLink traffic systems followed at once.
 pub const MAX_TRAFFIC_SYSTEMS: usize = 32;
-/// The own transponder's ICAO address, whose ADS-B reports are the own
-/// aircraft and not traffic (no config key yet: set [`WorldSettings::own_icao`]).
-pub const OWN_ICAO: Option<u32> = None;
 /// The own aircraft has reached a mission item within this distance, m.
 pub const ARRIVAL_RADIUS_M: f64 = crate::sim::ARRIVAL_RADIUS_M;
 /// `GLOBAL_POSITION_INT.hdg` when the heading is unknown.
@@ -111,8 +108,6 @@ pub struct WorldSettings {
     pub autopilot: Autopilot,
     /// `[traffic]`.
     pub traffic: TrafficConfig,
-    /// The own transponder's ICAO address.
-    pub own_icao: Option<u32>,
     /// See [`PRESSURE_ALTITUDE_MARGIN_M`].
     pub pressure_altitude_margin_m: f64,
     /// See [`GEOID_MARGIN_M`].
@@ -133,7 +128,6 @@ impl WorldSettings {
             autopilot_component_id: config.link.autopilot_component_id,
             autopilot: config.link.autopilot,
             traffic: config.traffic.clone(),
-            own_icao: OWN_ICAO,
             pressure_altitude_margin_m: PRESSURE_ALTITUDE_MARGIN_M,
             geoid_margin_m: GEOID_MARGIN_M,
             arrival_radius_m: ARRIVAL_RADIUS_M,

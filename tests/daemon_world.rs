@@ -247,6 +247,45 @@ fn adsb_units_and_flags() {
 }
 
 #[test]
+fn the_own_transponder_heard_over_adsb_is_not_traffic() {
+    // traffic.own_icao as a config file gives it (a TOML hex integer).
+    let c = Config::from_toml_str("[traffic]\nown_icao = 0xABC123\n").unwrap();
+    assert_eq!(c.traffic.own_icao, Some(0xABC123));
+    let mut w = world_at_origin(|cfg| cfg.traffic = c.traffic.clone());
+    // Our own ADS-B out, heard 30 m away by our own receiver.
+    let r = w.apply(
+        &header(ADSB_RECEIVER),
+        &Adsb::at(0xABC123, 30.0, 0.0, 0.0, 8.0).message(),
+        1000,
+    );
+    assert_eq!(r.rejected, None);
+    assert!(w.traffic().by_icao(0xABC123).is_none());
+    assert_eq!(w.counters().own_echoes, 1);
+    // Any other address is traffic.
+    w.apply(
+        &header(ADSB_RECEIVER),
+        &Adsb::at(0xABC124, 30.0, 0.0, 0.0, 8.0).message(),
+        1000,
+    );
+    assert!(w.traffic().by_icao(0xABC124).is_some());
+    // Unset (the default), the same report is traffic.
+    let mut w = world_at_origin(|_| {});
+    w.apply(
+        &header(ADSB_RECEIVER),
+        &Adsb::at(0xABC123, 30.0, 0.0, 0.0, 8.0).message(),
+        1000,
+    );
+    assert!(w.traffic().by_icao(0xABC123).is_some());
+    // An address that is not 24 bits is refused with the key named.
+    for bad in ["0", "0x1000000"] {
+        let e = Config::from_toml_str(&format!("[traffic]\nown_icao = {bad}\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("traffic.own_icao") && !e.contains('\n'), "{e}");
+    }
+}
+
+#[test]
 fn adsb_tslc_ages_the_report_and_stale_reports_are_refused() {
     let mut w = world_at_origin(|_| {});
     let mut a = Adsb::at(0x0000AA, 1000.0, 0.0, 180.0, 10.0);

@@ -59,7 +59,8 @@ impl World {
         if icao == 0 {
             return Err(Rejection::IcaoZero);
         }
-        if self.settings.own_icao == Some(d.ICAO_address) || self.settings.own_icao == Some(icao) {
+        let own = self.settings.traffic.own_icao;
+        if own == Some(d.ICAO_address) || own == Some(icao) {
             self.counters.own_echoes += 1;
             return Ok(None);
         }
