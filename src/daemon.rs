@@ -49,6 +49,7 @@
 
 pub mod pipeline;
 pub mod report;
+pub mod shadow;
 
 use std::future::Future;
 use std::time::{Duration, Instant};

@@ -286,6 +286,55 @@ fn the_own_transponder_heard_over_adsb_is_not_traffic() {
 }
 
 #[test]
+fn a_track_that_flies_with_us_is_suspected_as_our_own_transponder() {
+    use intentcas::daemon::shadow::{SHADOW_STEPS, ShadowWatch};
+    let mut w = world_with(|_| {});
+    let mut watch = ShadowWatch::default();
+    let mut flagged = Vec::new();
+    for k in 0..(SHADOW_STEPS + 5) {
+        let t = 1000 * (k + 1);
+        let north = 8.0 * f64::from(k);
+        w.apply(
+            &header(AUTOPILOT),
+            &gpi(t, north, 0.0, 8.0, 0.0, 0),
+            u64::from(t),
+        );
+        // Our own transponder, 12 m off (GPS of a different antenna).
+        let echo = Adsb::at(0xABC123, north + 12.0, 0.0, 0.0, 8.0);
+        w.apply(&header(ADSB_RECEIVER), &echo.message(), u64::from(t));
+        // Traffic as close, crossing: never a suspect.
+        let crossing = Adsb::at(0x000777, north, 40.0, 90.0, 8.0);
+        w.apply(&header(ADSB_RECEIVER), &crossing.message(), u64::from(t));
+        let snap = w.snapshot(u64::from(t)).unwrap();
+        if let Some(icao) = watch.observe(&snap) {
+            flagged.push((k, icao));
+        }
+    }
+    // Said once, after SHADOW_STEPS steps in a row.
+    assert_eq!(flagged, vec![(SHADOW_STEPS - 1, 0xABC123)]);
+    assert_eq!(watch.suspects(), vec![0xABC123]);
+
+    // A streak is steps in a row: one step apart resets it.
+    let mut w = world_with(|_| {});
+    let mut watch = ShadowWatch::default();
+    for k in 0..(2 * SHADOW_STEPS) {
+        let t = 1000 * (k + 1);
+        let north = 8.0 * f64::from(k);
+        w.apply(
+            &header(AUTOPILOT),
+            &gpi(t, north, 0.0, 8.0, 0.0, 0),
+            u64::from(t),
+        );
+        let off = if k == SHADOW_STEPS - 2 { 300.0 } else { 12.0 };
+        let echo = Adsb::at(0xABC123, north + off, 0.0, 0.0, 8.0);
+        w.apply(&header(ADSB_RECEIVER), &echo.message(), u64::from(t));
+        let snap = w.snapshot(u64::from(t)).unwrap();
+        let fresh = watch.observe(&snap);
+        assert_eq!(fresh.is_some(), k == 2 * SHADOW_STEPS - 2, "step {k}");
+    }
+}
+
+#[test]
 fn adsb_tslc_ages_the_report_and_stale_reports_are_refused() {
     let mut w = world_at_origin(|_| {});
     let mut a = Adsb::at(0x0000AA, 1000.0, 0.0, 180.0, 10.0);

@@ -35,6 +35,7 @@ use crate::model::State;
 use crate::world::{Snapshot, World, WorldSettings};
 
 use super::report::{DaemonReport, Engagement, MissionReport, Samples, StatusCounts};
+use super::shadow::ShadowWatch;
 
 /// Name of the `NAMED_VALUE_FLOAT` that ends every control step.
 pub const CAS_TICK: &str = "CAS_TICK";
@@ -164,6 +165,8 @@ pub struct Pipeline {
     solve_ms: Samples,
     statuses: StatusCounts,
     prediction_fallbacks: u64,
+    shadow: ShadowWatch,
+    own_icao: Option<u32>,
     last_step_ms: u64,
 }
 
@@ -200,6 +203,8 @@ impl Pipeline {
             solve_ms: Samples::default(),
             statuses: StatusCounts::default(),
             prediction_fallbacks: 0,
+            shadow: ShadowWatch::default(),
+            own_icao: config.traffic.own_icao,
             last_step_ms: 0,
         }
     }
@@ -293,6 +298,21 @@ impl Pipeline {
                         "control: the step before {boundary} ms is still being solved; skipping this one"
                     );
                 } else if let Some(snapshot) = self.world.snapshot(t) {
+                    if let Some(icao) = self.shadow.observe(&snapshot) {
+                        let hint = match self.own_icao {
+                            None => format!(
+                                "if it is our own transponder, set traffic.own_icao = {icao:#08X}"
+                            ),
+                            Some(own) => format!(
+                                "traffic.own_icao is {own:#08X}: if this is our own transponder, that is wrong"
+                            ),
+                        };
+                        warn!(
+                            "traffic: ICAO {icao:#08X} has flown with us (within {} m, same speed and course) for {} steps; {hint}",
+                            super::shadow::SHADOW_DISTANCE_M,
+                            super::shadow::SHADOW_STEPS
+                        );
+                    }
                     let solve = !snapshot.observations.is_empty() || self.guidance.holds_control();
                     self.in_flight = Some(boundary);
                     out.step = Some(StepRequest {
@@ -492,6 +512,7 @@ impl Pipeline {
             solve_ms: self.solve_ms.percentiles(),
             statuses: self.statuses,
             prediction_fallbacks: self.prediction_fallbacks,
+            suspected_own_icao: self.shadow.suspects(),
             rejected,
             rejected_total: rejected.total(),
             tracks: self.world.traffic().len(),

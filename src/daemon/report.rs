@@ -88,6 +88,10 @@ pub struct DaemonReport {
     /// Intruders whose intent could not be predicted at a solve (a broken
     /// state or route) and were flown straight instead.
     pub prediction_fallbacks: u64,
+    /// ICAO addresses whose track flew with the own aircraft for
+    /// [`super::shadow::SHADOW_STEPS`] steps in a row: probably our own
+    /// transponder (see `traffic.own_icao`).
+    pub suspected_own_icao: Vec<u32>,
     /// Reports refused, by reason.
     pub rejected: RejectCounts,
     /// All refused reports.
