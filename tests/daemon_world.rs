@@ -285,13 +285,16 @@ fn the_own_transponder_heard_over_adsb_is_not_traffic() {
     }
 }
 
-#[test]
-fn a_track_that_flies_with_us_is_suspected_as_our_own_transponder() {
-    use intentcas::daemon::shadow::{SHADOW_STEPS, ShadowWatch};
+/// The own aircraft flies north at 8 m/s for `steps` control steps with
+/// ADS-B reports of `0xABC123` at `offset(k)` metres ahead of it and of
+/// crossing traffic `0x000777` 40 m to the side; the steps at which the
+/// shadow watch names an address.
+fn shadow_flight(steps: u32, offset: impl Fn(u32) -> f64) -> (Vec<(u32, u32)>, Vec<u32>) {
+    use intentcas::daemon::shadow::ShadowWatch;
     let mut w = world_with(|_| {});
     let mut watch = ShadowWatch::default();
     let mut flagged = Vec::new();
-    for k in 0..(SHADOW_STEPS + 5) {
+    for k in 0..steps {
         let t = 1000 * (k + 1);
         let north = 8.0 * f64::from(k);
         w.apply(
@@ -299,39 +302,29 @@ fn a_track_that_flies_with_us_is_suspected_as_our_own_transponder() {
             &gpi(t, north, 0.0, 8.0, 0.0, 0),
             u64::from(t),
         );
-        // Our own transponder, 12 m off (GPS of a different antenna).
-        let echo = Adsb::at(0xABC123, north + 12.0, 0.0, 0.0, 8.0);
+        let echo = Adsb::at(0xABC123, north + offset(k), 0.0, 0.0, 8.0);
         w.apply(&header(ADSB_RECEIVER), &echo.message(), u64::from(t));
-        // Traffic as close, crossing: never a suspect.
         let crossing = Adsb::at(0x000777, north, 40.0, 90.0, 8.0);
         w.apply(&header(ADSB_RECEIVER), &crossing.message(), u64::from(t));
-        let snap = w.snapshot(u64::from(t)).unwrap();
-        if let Some(icao) = watch.observe(&snap) {
+        if let Some(icao) = watch.observe(&w.snapshot(u64::from(t)).unwrap()) {
             flagged.push((k, icao));
         }
     }
-    // Said once, after SHADOW_STEPS steps in a row.
-    assert_eq!(flagged, vec![(SHADOW_STEPS - 1, 0xABC123)]);
-    assert_eq!(watch.suspects(), vec![0xABC123]);
+    (flagged, watch.suspects())
+}
 
-    // A streak is steps in a row: one step apart resets it.
-    let mut w = world_with(|_| {});
-    let mut watch = ShadowWatch::default();
-    for k in 0..(2 * SHADOW_STEPS) {
-        let t = 1000 * (k + 1);
-        let north = 8.0 * f64::from(k);
-        w.apply(
-            &header(AUTOPILOT),
-            &gpi(t, north, 0.0, 8.0, 0.0, 0),
-            u64::from(t),
-        );
-        let off = if k == SHADOW_STEPS - 2 { 300.0 } else { 12.0 };
-        let echo = Adsb::at(0xABC123, north + off, 0.0, 0.0, 8.0);
-        w.apply(&header(ADSB_RECEIVER), &echo.message(), u64::from(t));
-        let snap = w.snapshot(u64::from(t)).unwrap();
-        let fresh = watch.observe(&snap);
-        assert_eq!(fresh.is_some(), k == 2 * SHADOW_STEPS - 2, "step {k}");
-    }
+#[test]
+fn a_track_that_flies_with_us_is_suspected_as_our_own_transponder() {
+    use intentcas::daemon::shadow::SHADOW_STEPS;
+    // Our own transponder, 12 m off (another antenna), is named once, after
+    // SHADOW_STEPS steps in a row; the crossing traffic as close never is.
+    let (flagged, suspects) = shadow_flight(SHADOW_STEPS + 5, |_| 12.0);
+    assert_eq!(flagged, vec![(SHADOW_STEPS - 1, 0xABC123)]);
+    assert_eq!(suspects, vec![0xABC123]);
+    // A streak is steps in a row: one step away starts it again.
+    let away = SHADOW_STEPS - 2;
+    let (flagged, _) = shadow_flight(2 * SHADOW_STEPS, |k| if k == away { 300.0 } else { 12.0 });
+    assert_eq!(flagged, vec![(away + SHADOW_STEPS, 0xABC123)]);
 }
 
 #[test]
