@@ -229,6 +229,7 @@ struct LinkWatch {
     position: Option<Instant>,
     lost: bool,
     losses: u64,
+    position_losses: u64,
     last_warning: Option<Instant>,
 }
 
@@ -599,12 +600,24 @@ impl Shell {
         if ever && !alive && !w.lost {
             w.lost = true;
             w.losses += 1;
-            warn!(
-                "link: nothing from the autopilot {}/{} for {} s (heartbeat or position): link lost; setpoints stopped",
-                self.config.link.autopilot_system_id,
-                self.config.link.autopilot_component_id,
-                LINK_LOSS_TIMEOUT.as_secs()
-            );
+            if heard(w.heartbeat) {
+                // The link is up: the autopilot has no position to give
+                // (GPS fix or EKF lost), which no setpoint can mend.
+                w.position_losses += 1;
+                warn!(
+                    "link: the autopilot {}/{} is heard but has sent no position for {} s (GPS fix or EKF lost?); setpoints stopped",
+                    self.config.link.autopilot_system_id,
+                    self.config.link.autopilot_component_id,
+                    LINK_LOSS_TIMEOUT.as_secs()
+                );
+            } else {
+                warn!(
+                    "link: nothing from the autopilot {}/{} for {} s (heartbeat or position): link lost; setpoints stopped",
+                    self.config.link.autopilot_system_id,
+                    self.config.link.autopilot_component_id,
+                    LINK_LOSS_TIMEOUT.as_secs()
+                );
+            }
             self.pipeline.on_link_lost();
             self.last_tick = None;
         } else if w.lost && alive {
@@ -734,6 +747,7 @@ impl Shell {
         report.step_latency_ms = self.step_latency.percentiles();
         report.link = self.link.stats();
         report.link_losses = self.watch.losses;
+        report.position_losses = self.watch.position_losses;
         report.rho_m = self.config.controller.rho_m;
         report.min_observed_separation_m = self.separation.min.map(|(d, _)| d);
         report.time_of_min_observed_s = self.separation.min.map(|(_, t)| t as f64 / 1000.0);

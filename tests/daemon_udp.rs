@@ -261,11 +261,13 @@ impl Autopilot {
 
 /// A link outage: from sim time `at_ms` the autopilot says nothing for
 /// `wall` (it still listens), then comes back in AUTO, as an autopilot that
-/// lost its setpoints would.
+/// lost its setpoints would. With `heartbeats` it keeps sending those, once a
+/// second, and only its positions stop (a lost GPS fix, not a lost link).
 #[derive(Clone, Copy)]
 struct Outage {
     at_ms: u64,
     wall: Duration,
+    heartbeats: bool,
 }
 
 struct Flight {
@@ -314,7 +316,13 @@ async fn fly(outage: Option<Outage>, end_ms: u64) -> Flight {
         let t = ap.t_ms;
         if let Some(o) = outage.filter(|o| o.at_ms == t) {
             let start = Instant::now();
-            ap.serve(start + o.wall, None).await;
+            while start.elapsed() < o.wall {
+                if o.heartbeats {
+                    ap.send(&ap.heartbeat()).await;
+                }
+                let chunk = (start + o.wall).min(Instant::now() + Duration::from_secs(1));
+                ap.serve(chunk, None).await;
+            }
             outage_window = Some((start, Instant::now()));
             ap.mode = 3;
             ap.record.modes.push((t, 3));
@@ -471,6 +479,7 @@ async fn a_lost_link_stops_the_stream_and_the_daemon_takes_over_again_when_it_re
     let outage = Outage {
         at_ms: 8_500,
         wall: Duration::from_millis(4_500),
+        heartbeats: false,
     };
     let Flight {
         record,
@@ -496,6 +505,7 @@ async fn a_lost_link_stops_the_stream_and_the_daemon_takes_over_again_when_it_re
         during.len()
     );
     assert_eq!(report.link_losses, 1);
+    assert_eq!(report.position_losses, 0, "heartbeats stopped too");
     // Back, in AUTO with the intruder still there: GUIDED again, streaming again.
     let again = r
         .mode_commands
@@ -507,6 +517,28 @@ async fn a_lost_link_stops_the_stream_and_the_daemon_takes_over_again_when_it_re
     // And still hands back in the end.
     assert_eq!(r.modes.last().map(|m| m.1), Some(3));
     assert!(report.engagements.iter().all(|e| e.end_s.is_some()));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn positions_stopping_while_heartbeats_go_on_is_told_apart_from_a_lost_link() {
+    let outage = Outage {
+        at_ms: 8_500,
+        wall: Duration::from_millis(4_500),
+        heartbeats: true,
+    };
+    let Flight { record, report, .. } = fly(Some(outage), END_MS).await;
+    // The same stand-down: nothing to steer from, so no setpoints.
+    assert_eq!(report.link_losses, 1);
+    assert_eq!(report.position_losses, 1);
+    // And the same recovery.
+    assert!(
+        record
+            .mode_commands
+            .iter()
+            .any(|&(t, m)| m == 4.0 && t >= outage.at_ms),
+        "takes control again once positions return"
+    );
+    assert_eq!(record.modes.last().map(|m| m.1), Some(3));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

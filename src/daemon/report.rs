@@ -108,6 +108,9 @@ pub struct DaemonReport {
     pub link: LinkStats,
     /// Times the autopilot link was lost (no heartbeat or position for 3 s).
     pub link_losses: u64,
+    /// Of those, the times heartbeats kept coming but positions stopped (the
+    /// autopilot lost its GPS fix or estimate, not the link).
+    pub position_losses: u64,
     /// Last vehicle time heard, s.
     pub vehicle_time_s: Option<f64>,
     /// The separation to keep (`controller.rho_m`), m.
