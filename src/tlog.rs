@@ -38,7 +38,8 @@
 //!   garbage is counted as skipped bytes, not as `bad_crc` / `unknown_id`:
 //!   nothing anchors it.
 //! - A record cut short in mid-file whose announced end happens to look in
-//!   step is counted as `bad_crc`, and the record it runs into is lost.
+//!   step, and that runs into a record which is itself damaged, is counted as
+//!   one `bad_crc` (an intact record it runs into is found and kept).
 //! - Signatures of signed MAVLink 2 frames are not verified (a log has no key);
 //!   they are counted in `signed`.
 
@@ -352,9 +353,15 @@ impl TlogReader {
 
     /// Start of the next record after `from` whose frame checks out.
     fn resync(&self, from: usize) -> Option<usize> {
+        self.resync_before(from, self.data.len())
+    }
+
+    /// [`Self::resync`] for a frame whose magic byte lies before `end`.
+    fn resync_before(&self, from: usize, end: usize) -> Option<usize> {
+        let end = end.min(self.data.len());
         let mut at = from + 1 + TIMESTAMP_LEN;
-        while at < self.data.len() {
-            let rest = &self.data[at..];
+        while at < end {
+            let rest = &self.data[at..end];
             let next = rest
                 .iter()
                 .position(|&b| b == frame::MAGIC_V1 || b == frame::MAGIC_V2)?;
@@ -437,7 +444,14 @@ impl Iterator for TlogReader {
                         Err(_) => self.stats.undecodable += 1,
                     }
                 }
-                Record::Dropped(layout, why) if self.in_step(magic_at + layout.len) => {
+                // A frame that fails its check but is followed in step is
+                // taken as a damaged frame, unless a frame that checks out
+                // starts inside it: then it was a record cut short running
+                // into that one, which is kept.
+                Record::Dropped(layout, why)
+                    if self.in_step(magic_at + layout.len)
+                        && self.resync_before(start, magic_at + layout.len).is_none() =>
+                {
                     self.pos = magic_at + layout.len;
                     match why {
                         Drop::BadCrc => self.stats.bad_crc += 1,
@@ -515,16 +529,11 @@ mod tests {
                             garbage.len()
                         );
                         let expected = usize::from(cut == whole) + usize::from(follow);
-                        // A cut record's announced end can land, by chance,
-                        // in step inside the record after it: it is then
-                        // taken as a frame with a bad checksum and swallows
-                        // that record (a known limitation).
-                        let dropped = stats.frames_dropped() as usize;
-                        if !follow {
-                            assert_eq!(dropped, 0, "{case}: {stats:?}");
-                        }
-                        assert!(dropped <= 1, "{case}: {stats:?}");
-                        assert_eq!(entries.len() + dropped, expected, "{case}: {stats:?}");
+                        // Even where a cut record's announced end lands, by
+                        // chance, in step inside the record after it, that
+                        // record is found.
+                        assert_eq!(stats.frames_dropped(), 0, "{case}: {stats:?}");
+                        assert_eq!(entries.len(), expected, "{case}: {stats:?}");
                         for e in &entries {
                             assert_eq!(
                                 (e.timestamp_us, e.version, &e.message),
@@ -533,14 +542,12 @@ mod tests {
                             );
                         }
                         assert_eq!(stats.frames_read, entries.len() as u64, "{case}");
-                        if dropped == 0 {
-                            let read = (whole * entries.len()) as u64;
-                            assert_eq!(
-                                stats.skipped_bytes + stats.truncated_tail + read,
-                                len,
-                                "{case}: {stats:?}"
-                            );
-                        }
+                        let read = (whole * entries.len()) as u64;
+                        assert_eq!(
+                            stats.skipped_bytes + stats.truncated_tail + read,
+                            len,
+                            "{case}: {stats:?}"
+                        );
                         if garbage.is_empty() && !follow && cut < whole {
                             assert_eq!(stats.truncated_tail, cut as u64, "{case}");
                         }
