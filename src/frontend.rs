@@ -1,6 +1,6 @@
 //! What both binaries, `intentcas` and `intentcas-sitl`, share at their edge:
-//! reading the encounter named on the command line, logging to stderr, and
-//! waiting for SIGINT / SIGTERM. Errors are `anyhow` here, as in the binaries,
+//! reading the encounter named on the command line, parsing a speed-up,
+//! logging to stderr, and waiting for SIGINT / SIGTERM. Errors are `anyhow` here, as in the binaries,
 //! because they end as one line on stderr rather than being matched on.
 
 use std::io::IsTerminal;
@@ -87,5 +87,39 @@ pub async fn shutdown_signal() -> Signal {
     tokio::select! {
         () = interrupt => Signal::Interrupt,
         () = terminate => Signal::Terminate,
+    }
+}
+
+/// A speed-up over real time as every command takes it (`demo --speedup`,
+/// `intentcas-sitl --speedup`, `replay --rate`): a positive factor `K`, or
+/// `max` (any case) or `0` for as fast as the run can go (`None`).
+pub fn parse_speedup(s: &str) -> std::result::Result<Option<f64>, String> {
+    let s = s.trim();
+    if s.eq_ignore_ascii_case("max") {
+        return Ok(None);
+    }
+    match s.parse::<f64>() {
+        Ok(0.0) => Ok(None),
+        Ok(k) if k.is_finite() && k > 0.0 => Ok(Some(k)),
+        _ => Err(format!(
+            "'{s}' is not a positive factor, 0 or 'max' (1 is real time)"
+        )),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_speedup;
+
+    #[test]
+    fn speedups() {
+        assert_eq!(parse_speedup("max"), Ok(None));
+        assert_eq!(parse_speedup(" MAX "), Ok(None));
+        assert_eq!(parse_speedup("0"), Ok(None));
+        assert_eq!(parse_speedup("2.5"), Ok(Some(2.5)));
+        for bad in ["-1", "inf", "NaN", "fast", ""] {
+            let e = parse_speedup(bad).unwrap_err();
+            assert!(e.contains("positive factor"), "{bad}: {e}");
+        }
     }
 }

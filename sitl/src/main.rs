@@ -149,14 +149,7 @@ struct Args {
 struct Speedup(Option<f64>);
 
 fn parse_speedup(s: &str) -> Result<Speedup, String> {
-    if s.eq_ignore_ascii_case("max") {
-        return Ok(Speedup(None));
-    }
-    match s.parse::<f64>() {
-        Ok(k) if k.is_finite() && k > 0.0 => Ok(Speedup(Some(k))),
-        Ok(0.0) => Ok(Speedup(None)),
-        _ => Err(format!("'{s}' is not a positive number or `max`")),
-    }
+    intentcas::frontend::parse_speedup(s).map(Speedup)
 }
 
 fn parse_mode(s: &str) -> Result<FlightMode, String> {

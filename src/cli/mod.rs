@@ -584,18 +584,8 @@ pub fn demo(a: &DemoArgs) -> Result<()> {
         .autopilot
         .parse()
         .map_err(|e| anyhow::anyhow!("--autopilot: {e}"))?;
-    let speedup = match a.speedup.as_str() {
-        "max" => None,
-        s => {
-            let k: f64 = s
-                .parse()
-                .map_err(|_| anyhow::anyhow!("--speedup: '{s}' is not a number or 'max'"))?;
-            if !(k.is_finite() && k > 0.0) {
-                bail!("--speedup must be > 0 or 'max' (got {s})");
-            }
-            Some(k)
-        }
-    };
+    let speedup = intentcas::frontend::parse_speedup(&a.speedup)
+        .map_err(|e| anyhow::anyhow!("--speedup: {e}"))?;
     let encounter = load_encounter(&a.scenario)?;
     let config = load_config(a.config.as_deref())?;
     let opts = intentcas::demo::DemoOptions {

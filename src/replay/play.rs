@@ -55,17 +55,7 @@ impl FromStr for Rate {
     /// `max` or `0`: as fast as possible; a positive number `K`: K times the
     /// recorded rate.
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        let s = s.trim();
-        if s.eq_ignore_ascii_case("max") {
-            return Ok(Rate::Max);
-        }
-        match s.parse::<f64>() {
-            Ok(0.0) => Ok(Rate::Max),
-            Ok(k) if k.is_finite() && k > 0.0 => Ok(Rate::Times(k)),
-            _ => Err(format!(
-                "'{s}' is not a positive factor, 0 or 'max' (e.g. --rate 1 plays in real time)"
-            )),
-        }
+        Ok(crate::frontend::parse_speedup(s)?.map_or(Rate::Max, Rate::Times))
     }
 }
 
