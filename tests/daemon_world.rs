@@ -6,6 +6,9 @@
 //! mission protocol (retries, timeouts, legacy fallback, ArduPilot's home
 //! item, re-download on change).
 
+#[path = "support/shared.rs"]
+mod shared;
+
 use intentcas::config::Config;
 use intentcas::geo::{Geodetic, LocalFrame};
 use intentcas::link::dialect::{
@@ -889,6 +892,99 @@ fn mission_download_with_ardupilot_home_item() {
     let m = out.completed.unwrap();
     assert!(m.home.is_none());
     assert_eq!(m.items[0].seq, 0);
+}
+
+/// `m` as the vehicle sends it to a ground station (255/190) instead of us.
+fn to_gcs(m: MavMessage) -> MavMessage {
+    match m {
+        MavMessage::MISSION_COUNT(mut d) => {
+            (d.target_system, d.target_component) = (255, 190);
+            MavMessage::MISSION_COUNT(d)
+        }
+        MavMessage::MISSION_ITEM_INT(mut d) => {
+            (d.target_system, d.target_component) = (255, 190);
+            MavMessage::MISSION_ITEM_INT(d)
+        }
+        other => other,
+    }
+}
+
+#[test]
+fn a_mission_sent_to_a_ground_station_is_overheard_in_any_order_with_repeats() {
+    use intentcas::link::mission::MissionListener;
+    let settings = MissionSettings {
+        identity: US,
+        timeout_ms: 1500,
+        retries: 3,
+        retry_after_failure_ms: 6000,
+    };
+    let ap = header(AUTOPILOT);
+    let mut l = MissionListener::new(1, 1, settings);
+    assert!(l.on_message(&ap, &to_gcs(count(3))).is_none());
+    // The ground station's retries repeat and reorder items.
+    for (seq, n, e) in [(0, 0.0, 0.0), (2, 1000.0, 1000.0), (0, 0.0, 0.0)] {
+        assert!(l.on_message(&ap, &to_gcs(item(seq, n, e))).is_none());
+    }
+    // Not from the vehicle, or addressed to us (the client's): not counted.
+    assert!(
+        l.on_message(&header((255, 190)), &to_gcs(item(1, 1000.0, 0.0)))
+            .is_none()
+    );
+    assert!(l.on_message(&ap, &item(1, 1000.0, 0.0)).is_none());
+    let m = l
+        .on_message(&ap, &to_gcs(item(1, 1000.0, 0.0)))
+        .expect("complete");
+    assert!(m.home.is_some());
+    assert_eq!(
+        m.items.iter().map(|i| i.seq).collect::<Vec<_>>(),
+        vec![1, 2]
+    );
+    assert_eq!(m.count, 3);
+
+    // The pipeline takes it as the own mission, once.
+    let mut p = intentcas::daemon::Pipeline::new(&Config::default());
+    p.on_message(&ap, &gpi(1000, 0.0, 0.0, 8.0, 0.0, 0));
+    let download = [
+        count(3),
+        item(0, 0.0, 0.0),
+        item(1, 1000.0, 0.0),
+        item(2, 1000.0, 1000.0),
+    ];
+    for msg in download.clone() {
+        p.on_message(&ap, &to_gcs(msg));
+    }
+    let held = p.world().mission().expect("the overheard mission");
+    assert!(held.same_items(&m));
+    for msg in download {
+        p.on_message(&ap, &to_gcs(msg));
+    }
+    assert_eq!(
+        p.report().missions.overheard,
+        1,
+        "the same mission again is no news"
+    );
+}
+
+#[test]
+#[allow(deprecated)] // the log speaks the legacy MISSION_ITEM
+fn the_reference_vtol_log_holds_only_part_of_its_mission_which_is_not_taken() {
+    // A ground station asked for 14 items and heard only 0-4, many times
+    // over (pymavlink reads the same): an incomplete mission is no mission.
+    let Some(log) = shared::path("reference-data/tlogs/uavlogviewer_vtol_sitl.tlog") else {
+        return;
+    };
+    let settings = MissionSettings::from_config(&Config::default().link);
+    let mut l = intentcas::link::mission::MissionListener::new(1, 1, settings);
+    let mut seqs = std::collections::BTreeSet::new();
+    let mut complete = 0;
+    for e in intentcas::tlog::TlogReader::open(&log).unwrap() {
+        if let MavMessage::MISSION_ITEM(d) = &e.message {
+            seqs.insert(d.seq);
+        }
+        complete += usize::from(l.on_message(&e.header, &e.message).is_some());
+    }
+    assert_eq!(seqs.into_iter().collect::<Vec<_>>(), vec![0, 1, 2, 3, 4]);
+    assert_eq!(complete, 0);
 }
 
 #[test]

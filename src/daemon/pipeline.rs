@@ -29,7 +29,7 @@ use crate::config::{Autopilot, Config};
 use crate::control::{ControlError, Controller, Decision};
 use crate::guidance::{Assessment, Guidance, GuidanceEvent, GuidanceSettings};
 use crate::link::dialect::{MavAutopilot, NAMED_VALUE_FLOAT_DATA};
-use crate::link::mission::{MissionClient, MissionSettings};
+use crate::link::mission::{MissionClient, MissionListener, MissionSettings};
 use crate::link::{MavHeader, MavMessage};
 use crate::model::State;
 use crate::world::{Snapshot, World, WorldSettings};
@@ -150,6 +150,8 @@ pub struct Pipeline {
     guidance: Guidance,
     mission_settings: MissionSettings,
     own_mission: MissionClient,
+    own_listener: MissionListener,
+    overheard_missions: u64,
     own_mission_started: bool,
     traffic_missions: BTreeMap<u8, MissionClient>,
     schedule: Schedule,
@@ -181,11 +183,19 @@ impl Pipeline {
             mission_settings,
         );
         own_mission.set_home_item(config.link.autopilot != Autopilot::Px4);
+        let mut own_listener = MissionListener::new(
+            config.link.autopilot_system_id,
+            config.link.autopilot_component_id,
+            mission_settings,
+        );
+        own_listener.set_home_item(config.link.autopilot != Autopilot::Px4);
         Self {
             world: World::new(WorldSettings::from_config(config)),
             guidance: Guidance::new(GuidanceSettings::from_config(config)),
             mission_settings,
             own_mission,
+            own_listener,
+            overheard_missions: 0,
             own_mission_started: false,
             traffic_missions: BTreeMap::new(),
             schedule: Schedule {
@@ -247,6 +257,7 @@ impl Pipeline {
                 .map(|a| a.autopilot == MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA)
                 .unwrap_or(true);
             self.own_mission.set_home_item(home);
+            self.own_listener.set_home_item(home);
             self.own_mission_started = true;
             out.send.extend(self.own_mission.start(now));
         }
@@ -357,6 +368,21 @@ impl Pipeline {
         let own = self.own_mission.on_message(header, message, now);
         out.send.extend(own.send);
         if let Some(mission) = own.completed {
+            self.world.set_own_mission(mission);
+        }
+        // A ground station downloading the mission: the vehicle's replies
+        // are its mission too (in a replay, often the only copy in the log).
+        if let Some(mission) = self.own_listener.on_message(header, message)
+            && self
+                .world
+                .mission()
+                .is_none_or(|held| !held.same_items(&mission))
+        {
+            info!(
+                items = mission.items.len(),
+                "mission: heard the autopilot send its mission to another station; using it"
+            );
+            self.overheard_missions += 1;
             self.world.set_own_mission(mission);
         }
         let Ok(sender) = u8::try_from(header.system_id) else {
@@ -521,6 +547,7 @@ impl Pipeline {
             missions: MissionReport {
                 own: self.own_mission.stats(),
                 own_items: self.world.mission().map_or(0, |m| m.items.len()),
+                overheard: self.overheard_missions,
                 traffic_missions: self
                     .world
                     .systems()

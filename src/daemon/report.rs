@@ -61,6 +61,9 @@ pub struct MissionReport {
     pub own: MissionStats,
     /// Items of the own mission held at the end (home excluded).
     pub own_items: usize,
+    /// Own missions taken from the autopilot's replies to another station's
+    /// download.
+    pub overheard: u64,
     /// Traffic systems whose mission was downloaded.
     pub traffic_missions: usize,
 }

@@ -50,6 +50,8 @@
 // MAVLink, and supporting autopilots that still need them is their purpose.
 #![allow(deprecated)]
 
+use std::collections::BTreeMap;
+
 use tracing::{debug, info, warn};
 
 use super::dialect::{
@@ -108,6 +110,39 @@ impl MissionItem {
     }
 }
 
+/// The mission item a `MISSION_ITEM_INT` or `MISSION_ITEM` of the mission
+/// (not fence or rally) list carries, with the (system, component) it is
+/// addressed to.
+fn item_of(message: &MavMessage) -> Option<((u8, u8), MissionItem)> {
+    // The two messages have the same fields; only x/y differ in encoding.
+    macro_rules! item {
+        ($d:expr, $degrees:expr) => {
+            (
+                ($d.target_system, $d.target_component),
+                MissionItem {
+                    seq: $d.seq,
+                    command: $d.command,
+                    frame: $d.frame,
+                    lat_deg: $degrees($d.x),
+                    lon_deg: $degrees($d.y),
+                    alt_m: f64::from($d.z),
+                    params: [$d.param1, $d.param2, $d.param3, $d.param4],
+                    current: $d.current != 0,
+                    autocontinue: $d.autocontinue != 0,
+                },
+            )
+        };
+    }
+    let mission = MavMissionType::MAV_MISSION_TYPE_MISSION;
+    match message {
+        MavMessage::MISSION_ITEM_INT(d) if d.mission_type == mission => {
+            Some(item!(d, |e7: i32| f64::from(e7) * 1e-7))
+        }
+        MavMessage::MISSION_ITEM(d) if d.mission_type == mission => Some(item!(d, f64::from)),
+        _ => None,
+    }
+}
+
 /// Navigation commands whose x/y are where the aircraft goes.
 fn is_positional(command: MavCmd) -> bool {
     use MavCmd::*;
@@ -153,6 +188,22 @@ pub struct Mission {
 }
 
 impl Mission {
+    /// The same items as `other`, whichever was flagged current when each
+    /// was downloaded (that flag moves as the vehicle flies).
+    pub fn same_items(&self, other: &Mission) -> bool {
+        let key = |m: &Mission| {
+            m.home
+                .iter()
+                .chain(&m.items)
+                .map(|i| MissionItem {
+                    current: false,
+                    ..i.clone()
+                })
+                .collect::<Vec<_>>()
+        };
+        self.count == other.count && key(self) == key(other)
+    }
+
     /// True without any item but home.
     pub fn is_empty(&self) -> bool {
         self.items.is_empty()
@@ -459,43 +510,12 @@ impl MissionClient {
                 }
                 self.on_count(d.count, d.opaque_id, now_ms, &mut out);
             }
-            MavMessage::MISSION_ITEM_INT(d) => {
-                if !self.addressed_to_us(d.target_system, d.target_component)
-                    || d.mission_type != MavMissionType::MAV_MISSION_TYPE_MISSION
+            MavMessage::MISSION_ITEM_INT(_) | MavMessage::MISSION_ITEM(_) => {
+                if let Some((to, item)) = item_of(message)
+                    && self.addressed_to_us(to.0, to.1)
                 {
-                    return out;
+                    self.on_item(item, now_ms, &mut out);
                 }
-                let item = MissionItem {
-                    seq: d.seq,
-                    command: d.command,
-                    frame: d.frame,
-                    lat_deg: f64::from(d.x) * 1e-7,
-                    lon_deg: f64::from(d.y) * 1e-7,
-                    alt_m: f64::from(d.z),
-                    params: [d.param1, d.param2, d.param3, d.param4],
-                    current: d.current != 0,
-                    autocontinue: d.autocontinue != 0,
-                };
-                self.on_item(item, now_ms, &mut out);
-            }
-            MavMessage::MISSION_ITEM(d) => {
-                if !self.addressed_to_us(d.target_system, d.target_component)
-                    || d.mission_type != MavMissionType::MAV_MISSION_TYPE_MISSION
-                {
-                    return out;
-                }
-                let item = MissionItem {
-                    seq: d.seq,
-                    command: d.command,
-                    frame: d.frame,
-                    lat_deg: f64::from(d.x),
-                    lon_deg: f64::from(d.y),
-                    alt_m: f64::from(d.z),
-                    params: [d.param1, d.param2, d.param3, d.param4],
-                    current: d.current != 0,
-                    autocontinue: d.autocontinue != 0,
-                };
-                self.on_item(item, now_ms, &mut out);
             }
             MavMessage::MISSION_ACK(d) => {
                 if !self.addressed_to_us(d.target_system, d.target_component) {
@@ -757,6 +777,91 @@ impl MissionClient {
             mavtype: result,
             mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
             opaque_id: self.opaque_id,
+        })
+    }
+}
+
+/// A mission overheard: the vehicle's replies while someone else (a ground
+/// station) downloads its mission. Every item is kept by sequence number, in
+/// either encoding, whatever order and repeats they come in; when all of
+/// them have been heard the mission is complete. Replies addressed to us are
+/// left to the [`MissionClient`].
+#[derive(Debug, Clone)]
+pub struct MissionListener {
+    target_system: u8,
+    target_component: u8,
+    identity: Identity,
+    home_item: bool,
+    count: Option<(u16, u32)>,
+    items: BTreeMap<u16, MissionItem>,
+}
+
+impl MissionListener {
+    /// Listens to `target_system` / `target_component` (0: any component);
+    /// `settings.identity` is who we are.
+    pub fn new(target_system: u8, target_component: u8, settings: MissionSettings) -> Self {
+        Self {
+            target_system,
+            target_component,
+            identity: settings.identity,
+            home_item: true,
+            count: None,
+            items: BTreeMap::new(),
+        }
+    }
+
+    /// Whether item 0 is the vehicle's home (ArduPilot) rather than a
+    /// waypoint (PX4), as [`MissionClient::set_home_item`].
+    pub fn set_home_item(&mut self, home_item: bool) {
+        self.home_item = home_item;
+    }
+
+    /// Feeds one received message; returns a mission once every item of
+    /// the last `MISSION_COUNT` heard has been heard.
+    pub fn on_message(&mut self, header: &MavHeader, message: &MavMessage) -> Option<Mission> {
+        let from_target = header.system_id == u32::from(self.target_system)
+            && (self.target_component == 0 || header.component_id == self.target_component);
+        if !from_target {
+            return None;
+        }
+        let me = self.identity;
+        let to_us = |(s, c): (u8, u8)| s == me.system_id && c == me.component_id;
+        match message {
+            MavMessage::MISSION_COUNT(d)
+                if d.mission_type == MavMissionType::MAV_MISSION_TYPE_MISSION
+                    && !to_us((d.target_system, d.target_component)) =>
+            {
+                self.items.clear();
+                self.count = Some((d.count, d.opaque_id));
+                if d.count == 0 {
+                    return self.complete();
+                }
+            }
+            _ => {
+                let (to, item) = item_of(message)?;
+                let (count, _) = self.count?;
+                if to_us(to) || item.seq >= count {
+                    return None;
+                }
+                self.items.insert(item.seq, item);
+                if self.items.len() == usize::from(count) {
+                    return self.complete();
+                }
+            }
+        }
+        None
+    }
+
+    fn complete(&mut self) -> Option<Mission> {
+        let (count, opaque_id) = self.count.take()?;
+        let mut items: Vec<MissionItem> = std::mem::take(&mut self.items).into_values().collect();
+        let home =
+            (self.home_item && items.first().is_some_and(|i| i.seq == 0)).then(|| items.remove(0));
+        Some(Mission {
+            home,
+            items,
+            count,
+            opaque_id,
         })
     }
 }

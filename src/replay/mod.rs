@@ -40,10 +40,11 @@
 //!   setpoints are recorded, not flown, so after an engagement the replayed
 //!   daemon judges a world its own commands did not shape (unless the log was
 //!   recorded with this daemon in the loop, as the simulator's are).
-//! - Only missions downloaded by a daemon with our ids are seen (the mission
-//!   client ignores replies addressed to a ground station): without one, the
-//!   conflict test uses the straight-on nominal path and guidance does not
-//!   engage ("no mission to resume").
+//! - The own mission is known only when the log holds a whole download of
+//!   it: by a daemon with our ids, or by a ground station (the pipeline
+//!   overhears the autopilot's replies). A download that never completed
+//!   gives nothing: the conflict test then uses the straight-on nominal path
+//!   and guidance does not engage ("no mission to resume").
 //! - The daemon's wall-clock keep-alive setpoints are not reproduced.
 //! - The whole file is read into memory ([`crate::tlog::TlogReader::open`]).
 
