@@ -50,6 +50,7 @@
 pub mod pipeline;
 pub mod report;
 pub mod shadow;
+pub mod watch;
 
 use std::future::Future;
 use std::time::{Duration, Instant};
@@ -185,7 +186,7 @@ struct Shell {
     controller: Option<Controller>,
     reset_controller: bool,
     solve: Option<InFlight>,
-    watch: LinkWatch,
+    watch: AutopilotWatch,
     setpoint_latency: report::Samples,
     step_latency: report::Samples,
     heartbeat_sent: bool,
@@ -221,16 +222,18 @@ struct SeparationWatch {
     min_planned: Option<f64>,
 }
 
-/// When the autopilot was last heard.
-#[derive(Debug, Default)]
-struct LinkWatch {
-    started: Option<Instant>,
-    heartbeat: Option<Instant>,
-    position: Option<Instant>,
-    lost: bool,
-    losses: u64,
-    position_losses: u64,
+/// When the autopilot was last heard, on seconds of wall time from `started`.
+#[derive(Debug)]
+struct AutopilotWatch {
+    started: Instant,
+    link: watch::LinkWatch,
     last_warning: Option<Instant>,
+}
+
+impl AutopilotWatch {
+    fn seconds(&self, t: Instant) -> f64 {
+        t.duration_since(self.started).as_secs_f64()
+    }
 }
 
 /// Runs the daemon on an open `link` until `shutdown` completes.
@@ -258,9 +261,10 @@ pub async fn run_on_link_with(
         controller: Some(controller),
         reset_controller: false,
         solve: None,
-        watch: LinkWatch {
-            started: Some(Instant::now()),
-            ..LinkWatch::default()
+        watch: AutopilotWatch {
+            started: Instant::now(),
+            link: watch::LinkWatch::new(LINK_LOSS_TIMEOUT),
+            last_warning: None,
         },
         setpoint_latency: report::Samples::default(),
         step_latency: report::Samples::default(),
@@ -381,12 +385,10 @@ impl Shell {
         let now = Instant::now();
         let repeated = self.note_position(header, message, now);
         let incoming = self.pipeline.on_message(header, message);
-        if incoming.autopilot_heartbeat {
-            self.watch.heartbeat = Some(now);
-        }
-        if incoming.own_position {
-            self.watch.position = Some(now);
-        }
+        let now_s = self.watch.seconds(now);
+        self.watch
+            .link
+            .heard(now_s, incoming.autopilot_heartbeat, incoming.own_position);
         if let Some(t) = self.pipeline.world().vehicle_time_ms() {
             if self.last_vehicle_time.is_none_or(|(last, _)| t != last) {
                 self.last_vehicle_time = Some((t, now));
@@ -592,45 +594,41 @@ impl Shell {
 
     async fn housekeeping(&mut self) {
         let now = Instant::now();
-        let w = &mut self.watch;
-        let heard =
-            |t: Option<Instant>| t.is_some_and(|t| now.duration_since(t) < LINK_LOSS_TIMEOUT);
-        let ever = w.heartbeat.is_some() && w.position.is_some();
-        let alive = heard(w.heartbeat) && heard(w.position);
-        if ever && !alive && !w.lost {
-            w.lost = true;
-            w.losses += 1;
-            if heard(w.heartbeat) {
-                // The link is up: the autopilot has no position to give
-                // (GPS fix or EKF lost), which no setpoint can mend.
-                w.position_losses += 1;
-                warn!(
-                    "link: the autopilot {}/{} is heard but has sent no position for {} s (GPS fix or EKF lost?); setpoints stopped",
+        let now_s = self.watch.seconds(now);
+        match self.watch.link.update(now_s) {
+            Some(watch::LinkChange::Lost { heartbeat_heard }) => {
+                let (system, component) = (
                     self.config.link.autopilot_system_id,
                     self.config.link.autopilot_component_id,
-                    LINK_LOSS_TIMEOUT.as_secs()
                 );
-            } else {
-                warn!(
-                    "link: nothing from the autopilot {}/{} for {} s (heartbeat or position): link lost; setpoints stopped",
-                    self.config.link.autopilot_system_id,
-                    self.config.link.autopilot_component_id,
-                    LINK_LOSS_TIMEOUT.as_secs()
-                );
+                let timeout = LINK_LOSS_TIMEOUT.as_secs();
+                if heartbeat_heard {
+                    // The link is up: the autopilot has no position to give
+                    // (GPS fix or EKF lost), which no setpoint can mend.
+                    warn!(
+                        "link: the autopilot {system}/{component} is heard but has sent no position for {timeout} s (GPS fix or EKF lost?); setpoints stopped"
+                    );
+                } else {
+                    warn!(
+                        "link: nothing from the autopilot {system}/{component} for {timeout} s (heartbeat or position): link lost; setpoints stopped"
+                    );
+                }
+                self.pipeline.on_link_lost();
+                self.last_tick = None;
             }
-            self.pipeline.on_link_lost();
-            self.last_tick = None;
-        } else if w.lost && alive {
-            w.lost = false;
-            info!("link: the autopilot is back");
-            self.pipeline.on_link_restored();
+            Some(watch::LinkChange::Restored) => {
+                info!("link: the autopilot is back");
+                self.pipeline.on_link_restored();
+            }
+            None => {}
         }
-        let quiet_since = w.started.unwrap_or(now);
+        let w = &mut self.watch;
+        let quiet_since = w.started;
         let due = w
             .last_warning
             .is_none_or(|t| now.duration_since(t) >= SILENCE_WARNING_PERIOD);
         if due && now.duration_since(quiet_since) >= SILENCE_WARNING_PERIOD {
-            if w.heartbeat.is_none() {
+            if !w.link.heartbeat_ever() {
                 warn!(
                     "link: no heartbeat from the autopilot {}/{} on {} yet (check link.connect and link.autopilot_system_id)",
                     self.config.link.autopilot_system_id,
@@ -638,7 +636,7 @@ impl Shell {
                     self.config.link.connect
                 );
                 w.last_warning = Some(now);
-            } else if w.position.is_none() {
+            } else if !w.link.position_ever() {
                 warn!(
                     "link: the autopilot sends no GLOBAL_POSITION_INT: set its stream rates (ArduPilot SRn_POSITION, PX4 MAV_n_CONFIG); no control step can run"
                 );
@@ -652,7 +650,7 @@ impl Shell {
     /// The last `CAS_TICK` again when nothing has come from the autopilot
     /// since it went out: a lockstepped simulator that lost it waits.
     async fn repeat_quiet_tick(&mut self, now: Instant) {
-        if self.watch.lost || self.solve.is_some() {
+        if self.watch.link.is_lost() || self.solve.is_some() {
             return;
         }
         let heard_since = self.last_position;
@@ -678,7 +676,7 @@ impl Shell {
     /// the stream never drops below its rate (PX4 leaves OFFBOARD after 1 s).
     async fn keepalive(&mut self, now: Instant) {
         let period = self.config.guidance.setpoint_period();
-        if self.watch.lost
+        if self.watch.link.is_lost()
             || !self.pipeline.guidance().is_streaming()
             || self.pipeline.step_in_flight()
         {
@@ -746,8 +744,8 @@ impl Shell {
         report.setpoint_latency_ms = self.setpoint_latency.percentiles();
         report.step_latency_ms = self.step_latency.percentiles();
         report.link = self.link.stats();
-        report.link_losses = self.watch.losses;
-        report.position_losses = self.watch.position_losses;
+        report.link_losses = self.watch.link.losses();
+        report.position_losses = self.watch.link.position_losses();
         report.rho_m = self.config.controller.rho_m;
         report.min_observed_separation_m = self.separation.min.map(|(d, _)| d);
         report.time_of_min_observed_s = self.separation.min.map(|(_, t)| t as f64 / 1000.0);

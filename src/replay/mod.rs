@@ -65,6 +65,7 @@ use crate::config::{Config, ConfigError};
 use crate::control::{ControlError, Controller};
 use crate::daemon::LINK_LOSS_TIMEOUT;
 use crate::daemon::pipeline::{Pipeline, StepRequest, StepResult, controller_for, run_step};
+use crate::daemon::watch::{LinkChange, LinkWatch};
 use crate::guidance::Phase;
 use crate::link::dialect::{MavAutopilot, MavCmd, MavType};
 use crate::link::{LinkError, MavHeader, MavMessage};
@@ -265,16 +266,6 @@ fn own_config(options: &ReplayOptions, survey: &Survey) -> (Config, OwnChoice) {
     }
 }
 
-/// Watches the autopilot on log time, as the daemon's shell does on its
-/// wall clock.
-#[derive(Debug, Default)]
-struct LinkWatch {
-    heartbeat: Option<f64>,
-    position: Option<f64>,
-    lost: bool,
-    losses: u64,
-}
-
 /// The replay in progress: the pipeline, its controller and the records.
 struct Replay {
     pipeline: Pipeline,
@@ -294,6 +285,8 @@ struct Replay {
     conflict_steps: Vec<ConflictStep>,
     engagements: Vec<EngagementReport>,
     phase: Phase,
+    /// The autopilot watched on log time, as the daemon watches it on its
+    /// wall clock.
     watch: LinkWatch,
     vehicle: VehicleClock,
 }
@@ -329,7 +322,7 @@ impl Replay {
             conflict_steps: Vec::new(),
             engagements: Vec::new(),
             phase: Phase::Monitoring,
-            watch: LinkWatch::default(),
+            watch: LinkWatch::new(LINK_LOSS_TIMEOUT),
             vehicle: VehicleClock::default(),
         })
     }
@@ -362,34 +355,29 @@ impl Replay {
     }
 
     fn watch_before(&mut self) {
-        let timeout = LINK_LOSS_TIMEOUT.as_secs_f64();
-        let w = &mut self.watch;
-        if let (Some(h), Some(p), false) = (w.heartbeat, w.position, w.lost) {
-            if self.now_s - h >= timeout || self.now_s - p >= timeout {
-                w.lost = true;
-                w.losses += 1;
-                tracing::info!(
-                    "replay: nothing from the autopilot for {timeout} s at {:.1} s of the log: the daemon would count the link as lost",
-                    self.now_s
-                );
-                self.pipeline.on_link_lost();
-            }
+        if let Some(LinkChange::Lost { heartbeat_heard }) = self.watch.update(self.now_s) {
+            let what = if heartbeat_heard {
+                "no position (heartbeats still came)"
+            } else {
+                "nothing"
+            };
+            tracing::info!(
+                "replay: {what} from the autopilot for {} s at {:.1} s of the log: the daemon would count the link as lost",
+                LINK_LOSS_TIMEOUT.as_secs(),
+                self.now_s
+            );
+            self.pipeline.on_link_lost();
         }
     }
 
     fn on_message(&mut self, header: &MavHeader, message: &MavMessage) {
         let incoming = self.pipeline.on_message(header, message);
-        if incoming.autopilot_heartbeat {
-            self.watch.heartbeat = Some(self.now_s);
-        }
-        if incoming.own_position {
-            self.watch.position = Some(self.now_s);
-        }
-        let timeout = LINK_LOSS_TIMEOUT.as_secs_f64();
-        let w = &mut self.watch;
-        let recent = |t: Option<f64>| t.is_some_and(|t| self.now_s - t < timeout);
-        if w.lost && recent(w.heartbeat) && recent(w.position) {
-            w.lost = false;
+        self.watch.heard(
+            self.now_s,
+            incoming.autopilot_heartbeat,
+            incoming.own_position,
+        );
+        if self.watch.update(self.now_s) == Some(LinkChange::Restored) {
             self.pipeline.on_link_restored();
         }
         if let Some(t) = self.pipeline.world().vehicle_time_ms() {
@@ -634,7 +622,8 @@ impl Replay {
             control_steps: daemon.control_steps,
             solves: daemon.solves,
             solve_ms: daemon.solve_ms,
-            link_losses: self.watch.losses,
+            link_losses: self.watch.losses(),
+            position_losses: self.watch.position_losses(),
             replay_wall_s: started.elapsed().as_secs_f64(),
             notes: Vec::new(),
             daemon,

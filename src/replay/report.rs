@@ -301,6 +301,9 @@ pub struct ReplayReport {
     pub solve_ms: Percentiles,
     /// Times the link would have counted as lost (log time).
     pub link_losses: u64,
+    /// Of those, times the autopilot's heartbeats still came but its
+    /// positions did not.
+    pub position_losses: u64,
     /// Wall time of the replay, s.
     pub replay_wall_s: f64,
     /// Findings worth a reader's attention, one line each.
