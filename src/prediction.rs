@@ -126,7 +126,7 @@ impl Predictor {
             Intent::None => 0,
             Intent::Next(p) => {
                 if (p - state.position()).norm() > accept
-                    && let Some(path) = first_leg(state, State::new(p.x, p.y, f64::NAN), radius)?
+                    && let Some(path) = first_leg(state, *p, None, radius)?
                 {
                     self.paths.push(path);
                     1
@@ -135,22 +135,22 @@ impl Predictor {
                 }
             }
             Intent::Route(wps) => {
-                let mut from = state;
-                let mut remaining: &[State] = &[];
+                // The first waypoint not passed and reachable without a
+                // loop (one reachable only by a loop is flown by).
+                let mut rest = None;
                 for (i, wp) in wps.iter().enumerate() {
-                    if passed(&state, wp.position(), accept, radius) {
-                        continue;
-                    }
-                    // A waypoint reachable only by a loop is flown by.
-                    if let Some(path) = first_leg(state, *wp, radius)? {
-                        remaining = &wps[i + 1..];
-                        from = path.end();
+                    if !passed(&state, wp.position(), accept, radius)
+                        && let Some(path) =
+                            first_leg(state, wp.position(), Some(wp.heading), radius)?
+                    {
                         self.paths.push(path);
+                        rest = Some(&wps[i + 1..]);
                         break;
                     }
                 }
-                let ahead = remaining.len() + usize::from(!self.paths.is_empty());
-                for wp in remaining {
+                let ahead = rest.map_or(0, |r| r.len() + 1);
+                let mut from = self.paths.last().map_or(state, DubinsPath::end);
+                for wp in rest.unwrap_or_default() {
                     if self.total_length() > speed * dt * steps as f64 {
                         break;
                     }
@@ -170,23 +170,28 @@ impl Predictor {
     }
 }
 
-/// The path from the aircraft to the first waypoint still ahead (a NaN
-/// heading asks for the point path only): the pose path, unless the waypoint
-/// is close and the pose path would loop, then the point path; `None` when
-/// that loops too, because the aircraft has drifted beside a waypoint it is
-/// about to reach (inside its turn circle). A real aircraft, and the
-/// open-loop schedule the simulator flies, goes on past it rather than
-/// circling back, so the caller treats it as flown by.
-fn first_leg(state: State, wp: State, radius: f64) -> Result<Option<DubinsPath>, DubinsError> {
-    let dist = (wp.position() - state.position()).norm();
+/// The path from the aircraft to the first waypoint still ahead, at `wp`
+/// with `heading` when one is given: the pose path, unless the waypoint is
+/// close and the pose path would loop, then the point path; `None` when that
+/// loops too, because the aircraft has drifted beside a waypoint it is about
+/// to reach (inside its turn circle). A real aircraft, and the open-loop
+/// schedule the simulator flies, goes on past it rather than circling back,
+/// so the caller treats it as flown by.
+fn first_leg(
+    state: State,
+    wp: Point,
+    heading: Option<f64>,
+    radius: f64,
+) -> Result<Option<DubinsPath>, DubinsError> {
+    let dist = (wp - state.position()).norm();
     let loops = |p: &DubinsPath| dist < 2.0 * radius && p.length() > dist + PI * radius;
-    if wp.heading.is_finite() {
-        let pose = DubinsPath::shortest(state, wp, radius)?;
+    if let Some(heading) = heading {
+        let pose = DubinsPath::shortest(state, State::new(wp.x, wp.y, heading), radius)?;
         if !loops(&pose) {
             return Ok(Some(pose));
         }
     }
-    let point = DubinsPath::to_point(state, wp.position(), radius)?;
+    let point = DubinsPath::to_point(state, wp, radius)?;
     Ok((!loops(&point)).then_some(point))
 }
 

@@ -522,11 +522,7 @@ impl Simulation {
                 self.dt,
                 self.horizon,
             );
-            if assess(&nominal, sets, self.conflict_threshold, self.dt)
-                .conflicts()
-                .next()
-                .is_some()
-            {
+            if assess(&nominal, sets, self.conflict_threshold, self.dt).conflict() {
                 self.conflict_steps += 1;
                 self.first_conflict_s.get_or_insert(t);
             }

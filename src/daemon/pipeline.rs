@@ -168,7 +168,6 @@ pub struct Pipeline {
     statuses: StatusCounts,
     prediction_fallbacks: u64,
     shadow: ShadowWatch,
-    own_icao: Option<u32>,
     last_step_ms: u64,
 }
 
@@ -214,7 +213,6 @@ impl Pipeline {
             statuses: StatusCounts::default(),
             prediction_fallbacks: 0,
             shadow: ShadowWatch::default(),
-            own_icao: config.traffic.own_icao,
             last_step_ms: 0,
         }
     }
@@ -310,7 +308,7 @@ impl Pipeline {
                     );
                 } else if let Some(snapshot) = self.world.snapshot(t) {
                     if let Some(icao) = self.shadow.observe(&snapshot) {
-                        let hint = match self.own_icao {
+                        let hint = match self.world.settings().traffic.own_icao {
                             None => format!(
                                 "if it is our own transponder, set traffic.own_icao = {icao:#08X}"
                             ),

@@ -143,6 +143,11 @@ fn item_of(message: &MavMessage) -> Option<((u8, u8), MissionItem)> {
     }
 }
 
+/// `header` is from `system` / `component` (0: any component).
+fn from_vehicle(header: &MavHeader, system: u8, component: u8) -> bool {
+    header.system_id == u32::from(system) && (component == 0 || header.component_id == component)
+}
+
 /// Navigation commands whose x/y are where the aircraft goes.
 fn is_positional(command: MavCmd) -> bool {
     use MavCmd::*;
@@ -478,8 +483,7 @@ impl MissionClient {
     }
 
     fn is_from_target(&self, header: &MavHeader) -> bool {
-        header.system_id == u32::from(self.target_system)
-            && (self.target_component == 0 || header.component_id == self.target_component)
+        from_vehicle(header, self.target_system, self.target_component)
     }
 
     fn addressed_to_us(&self, system: u8, component: u8) -> bool {
@@ -819,9 +823,7 @@ impl MissionListener {
     /// Feeds one received message; returns a mission once every item of
     /// the last `MISSION_COUNT` heard has been heard.
     pub fn on_message(&mut self, header: &MavHeader, message: &MavMessage) -> Option<Mission> {
-        let from_target = header.system_id == u32::from(self.target_system)
-            && (self.target_component == 0 || header.component_id == self.target_component);
-        if !from_target {
+        if !from_vehicle(header, self.target_system, self.target_component) {
             return None;
         }
         let me = self.identity;
