@@ -309,14 +309,15 @@ mod tests {
         let (v, u_max) = (14.964, 3.4385f64.to_radians());
         let r = predict_turn_rates(s0, v, u_max, &Intent::Route(wps.clone()), 1.0, 30).unwrap();
         let total_turn: f64 = r.iter().map(|u| u.abs()).sum();
-        assert!(total_turn < 0.6, "no loop: total turning {total_turn} rad");
+        // The turn onto the leg is 21.5 deg (0.375 rad); a loop would be 2 pi.
+        assert!(total_turn < 0.45, "no loop: total turning {total_turn} rad");
         // It ends on the leg to the last waypoint, heading along it.
         let end = *roll(s0, v, &r).last().unwrap();
         let leg = wps[1].position() - wps[0].position();
         let off = (end.position() - wps[0].position())
             .perp(&leg.normalize())
             .abs();
-        assert!(off < 40.0, "{off} m off the leg");
+        assert!(off < 15.0, "{off} m off the leg");
         assert!(wrap_angle(end.heading - wps[1].heading).abs() < 0.05);
 
         // Only the next waypoint shared, and inside the turn circle: straight on.
