@@ -985,6 +985,45 @@ impl GuidanceConfig {
     }
 }
 
+/// Where the daemon keeps what must outlive it (`[daemon]`).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DaemonConfig {
+    /// Directory of the daemon's state files (whether it held control, the
+    /// signing timestamp). Unset: systemd's `$STATE_DIRECTORY`, else
+    /// `$XDG_STATE_HOME/intentcas`, else `~/.local/state/intentcas`.
+    pub state_dir: Option<std::path::PathBuf>,
+}
+
+impl DaemonConfig {
+    /// The state directory in force: the configured one, else the first of
+    /// `$STATE_DIRECTORY` (systemd's `StateDirectory=`, first entry),
+    /// `$XDG_STATE_HOME/intentcas` and `$HOME/.local/state/intentcas`; `None`
+    /// when none can be had (the daemon then keeps no state, and says so).
+    pub fn state_dir(&self) -> Option<std::path::PathBuf> {
+        if let Some(d) = &self.state_dir {
+            return Some(d.clone());
+        }
+        let env = |k: &str| std::env::var_os(k).filter(|v| !v.is_empty());
+        if let Some(d) = env("STATE_DIRECTORY") {
+            // systemd separates several directories with ':'.
+            let first = d
+                .to_string_lossy()
+                .split(':')
+                .next()
+                .unwrap_or("")
+                .to_owned();
+            if !first.is_empty() {
+                return Some(first.into());
+            }
+        }
+        if let Some(d) = env("XDG_STATE_HOME") {
+            return Some(std::path::PathBuf::from(d).join("intentcas"));
+        }
+        env("HOME").map(|h| std::path::PathBuf::from(h).join(".local/state/intentcas"))
+    }
+}
+
 /// The whole daemon configuration.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -999,6 +1038,8 @@ pub struct Config {
     pub link: LinkConfig,
     /// `[guidance]`.
     pub guidance: GuidanceConfig,
+    /// `[daemon]`.
+    pub daemon: DaemonConfig,
 }
 
 impl Config {
