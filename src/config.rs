@@ -123,6 +123,19 @@ pub const DEFAULT_SETPOINT_RATE_HZ: f64 = 10.0;
 /// Slowest setpoint stream accepted, Hz: PX4 leaves OFFBOARD below 2 Hz, and
 /// 5 Hz leaves room for lost packets.
 pub const MIN_SETPOINT_RATE_HZ: f64 = 5.0;
+/// Default `guidance.failsafe_after_s`: how long the setpoint stream may
+/// stop while we hold control before the aircraft is handed to the failsafe.
+/// Two seconds, so that with the autopilot's mode-change latency (a heartbeat
+/// or two at 1 Hz) the aircraft is never left in GUIDED / OFFBOARD without
+/// setpoints for more than [`MAX_UNATTENDED_S`]; under ArduCopter's
+/// `GUID_TIMEOUT` (3 s), after which it stops and hovers in GUIDED.
+pub const DEFAULT_FAILSAFE_AFTER_S: f64 = 2.0;
+/// The longest the daemon may leave the aircraft in GUIDED / OFFBOARD without
+/// setpoints, s: `guidance.failsafe_after_s` is refused above this less the
+/// time a mode change takes to show.
+pub const MAX_UNATTENDED_S: f64 = 5.0;
+/// Time a commanded mode change takes to show in two heartbeats at 1 Hz, s.
+pub const MODE_CHANGE_SHOWS_S: f64 = 2.0;
 
 /// An unusable configuration or encounter file, as one line of text.
 #[derive(Debug, Error)]
@@ -934,6 +947,58 @@ pub fn check_connect(connect: &str) -> Result<(), ConfigError> {
     }
 }
 
+/// What the daemon hands the aircraft to when it cannot go on guiding it
+/// (`guidance.on_failure`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum FailureAction {
+    /// Resume the mission where the autopilot's mission now stands (AUTO,
+    /// PX4 MISSION).
+    #[default]
+    Resume,
+    /// Hold where it is: ArduCopter LOITER, ArduPlane LOITER (a circle),
+    /// PX4 HOLD (AUTO.LOITER).
+    Loiter,
+    /// Return to launch (RTL, PX4 AUTO.RTL).
+    Rtl,
+    /// Land where it is (ArduCopter LAND, PX4 AUTO.LAND; not ArduPlane).
+    Land,
+}
+
+impl FailureAction {
+    /// Every action, in the order of the `CAS_FAILSAFE` parameter's values.
+    pub const ALL: [FailureAction; 4] = [
+        FailureAction::Resume,
+        FailureAction::Loiter,
+        FailureAction::Rtl,
+        FailureAction::Land,
+    ];
+
+    /// The name used in files.
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            FailureAction::Resume => "resume",
+            FailureAction::Loiter => "loiter",
+            FailureAction::Rtl => "rtl",
+            FailureAction::Land => "land",
+        }
+    }
+
+    /// Its index in [`FailureAction::ALL`] (the `CAS_FAILSAFE` value).
+    pub fn index(self) -> u8 {
+        FailureAction::ALL
+            .iter()
+            .position(|a| *a == self)
+            .map_or(0, |i| i as u8)
+    }
+}
+
+impl fmt::Display for FailureAction {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// Engagement and setpoints (`[guidance]`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -944,6 +1009,16 @@ pub struct GuidanceConfig {
     pub clear_steps: usize,
     /// Setpoint stream rate, Hz.
     pub setpoint_rate_hz: f64,
+    /// The autopilot modes control may be taken from, by name: `"mission"`
+    /// (the flavour's mission mode) or a mode of the flavour (`"LOITER"`,
+    /// PX4 `"HOLD"`, ...). Never the guided mode: a ground station's GUIDED
+    /// target is not ours to fly over.
+    pub engage_from: Vec<String>,
+    /// Where the aircraft goes when we cannot keep guiding it.
+    pub on_failure: FailureAction,
+    /// How long the setpoint stream may stop while we hold control before
+    /// the aircraft is handed to `on_failure`, s.
+    pub failsafe_after_s: f64,
 }
 
 impl Default for GuidanceConfig {
@@ -952,9 +1027,15 @@ impl Default for GuidanceConfig {
             conflict_margin_m: DEFAULT_CONFLICT_MARGIN_M,
             clear_steps: DEFAULT_CLEAR_STEPS,
             setpoint_rate_hz: DEFAULT_SETPOINT_RATE_HZ,
+            engage_from: vec![MISSION_MODE_NAME.to_owned()],
+            on_failure: FailureAction::default(),
+            failsafe_after_s: DEFAULT_FAILSAFE_AFTER_S,
         }
     }
 }
+
+/// The name in `guidance.engage_from` for the flavour's mission mode.
+pub const MISSION_MODE_NAME: &str = "mission";
 
 impl GuidanceConfig {
     /// Check every value; the error names the first bad key.
@@ -964,6 +1045,23 @@ impl GuidanceConfig {
             return Err(ConfigError::invalid(
                 "guidance.clear_steps",
                 "guidance.clear_steps must be >= 1",
+            ));
+        }
+        check_finite("guidance.failsafe_after_s", self.failsafe_after_s)?;
+        let most = MAX_UNATTENDED_S - MODE_CHANGE_SHOWS_S;
+        if !(self.failsafe_after_s > 0.0 && self.failsafe_after_s <= most) {
+            return Err(ConfigError::invalid(
+                "guidance.failsafe_after_s",
+                format!(
+                    "guidance.failsafe_after_s must be in (0, {most}] (got {}): the aircraft must not be left in GUIDED / OFFBOARD without setpoints for more than {MAX_UNATTENDED_S} s",
+                    self.failsafe_after_s
+                ),
+            ));
+        }
+        if self.engage_from.is_empty() {
+            return Err(ConfigError::invalid(
+                "guidance.engage_from",
+                "guidance.engage_from must name at least one mode (e.g. [\"mission\"])",
             ));
         }
         check_finite("guidance.setpoint_rate_hz", self.setpoint_rate_hz)?;
@@ -1066,7 +1164,47 @@ impl Config {
         self.ownship.validate()?;
         self.traffic.validate()?;
         self.link.validate()?;
-        self.guidance.validate()
+        self.guidance.validate()?;
+        self.validate_modes()
+    }
+
+    /// `guidance.engage_from` and `guidance.on_failure` against the
+    /// configured flavour's modes.
+    fn validate_modes(&self) -> Result<(), ConfigError> {
+        use crate::guidance::flavour::{self, FlightMode};
+        let autopilot = self.link.autopilot;
+        for name in &self.guidance.engage_from {
+            match flavour::mode_by_name(autopilot, name) {
+                None => {
+                    return Err(ConfigError::invalid(
+                        "guidance.engage_from",
+                        format!(
+                            "guidance.engage_from: {autopilot} has no mode `{name}` (known: {})",
+                            flavour::mode_names(autopilot).join(", ")
+                        ),
+                    ));
+                }
+                Some(m) if flavour::mode_of(autopilot, m) == FlightMode::Guided => {
+                    return Err(ConfigError::invalid(
+                        "guidance.engage_from",
+                        format!(
+                            "guidance.engage_from must not name the guided mode `{name}`: a ground station's guided target is never flown over"
+                        ),
+                    ));
+                }
+                Some(_) => {}
+            }
+        }
+        if flavour::failsafe_mode(autopilot, self.guidance.on_failure).is_none() {
+            return Err(ConfigError::invalid(
+                "guidance.on_failure",
+                format!(
+                    "guidance.on_failure = \"{}\" is not available on {autopilot} (a fixed wing cannot land where it is): use resume, loiter or rtl",
+                    self.guidance.on_failure
+                ),
+            ));
+        }
+        Ok(())
     }
 }
 

@@ -14,20 +14,35 @@
 //!   `GLOBAL_POSITION_INT` to the first setpoint is recorded;
 //! - our `HEARTBEAT` (`MAV_TYPE_ONBOARD_CONTROLLER`, `MAV_AUTOPILOT_INVALID`)
 //!   at `link.heartbeat_hz` of wall time: it tells the link we are alive,
-//!   which is a wall-clock matter;
+//!   which is a wall-clock matter. Its `system_status` says how we are:
+//!   `ACTIVE`, `CRITICAL` while the link or position is lost, the solver
+//!   fails or the failsafe is on, `STANDBY` while disabled (`CAS_ENABLE` 0);
 //! - housekeeping every [`HOUSEKEEPING_PERIOD`] of wall time: link loss (no
 //!   autopilot heartbeat or position for [`LINK_LOSS_TIMEOUT`]: streaming
-//!   stops and resumes when the link returns), warnings when the autopilot
-//!   is silent or sends no positions, and a keep-alive setpoint when the
-//!   vehicle clock has gone quiet while we stream.
+//!   stops and resumes when the link returns; a silent TCP or serial link is
+//!   reopened), warnings when the autopilot is silent or sends no positions,
+//!   a keep-alive setpoint when the vehicle clock has gone quiet while we
+//!   stream, and the [`watch::StreamWatch`]: a setpoint stream we owe that
+//!   has stopped for `guidance.failsafe_after_s`, whatever the cause, hands
+//!   the aircraft to `guidance.on_failure`, asked again each second until
+//!   the heartbeat shows it out of GUIDED / OFFBOARD.
+//!
+//! The timers come before the receive branch in the `biased` select, so a
+//! flood of datagrams cannot starve them (a timer is ready only when due).
+//!
+//! While it holds control the daemon keeps [`state::CONTROL_FILE`] in its
+//! state directory; one that starts and finds it hands the aircraft to the
+//! failsafe if the autopilot's first heartbeat still shows the guided mode
+//! (a crash, a SIGKILL, a power cut of the companion computer).
 //!
 //! The control logic runs on the vehicle clock only; the wall clock
 //! ([`Instant`]) is used for the heartbeat, link-loss timeouts, the
 //! keep-alive and latency figures, never for a decision about the aircraft.
 //!
-//! On shutdown, if it holds control, the daemon hands back first (mission
-//! resume, repeated until the heartbeat shows the mission mode or
-//! [`SHUTDOWN_HANDBACK_WAIT`] passes), then returns its [`DaemonReport`].
+//! On shutdown, if it holds control, the daemon hands the aircraft to
+//! `guidance.on_failure` first (mission resume by default, repeated until the
+//! heartbeat shows it out of the guided mode or [`SHUTDOWN_HANDBACK_WAIT`]
+//! passes), then returns its [`DaemonReport`].
 //!
 //! Over a lossy link a lockstepped simulator (see `notes/contract.md`) may
 //! lose the step's `CAS_TICK` and wait for it. The daemon sends its last
@@ -50,6 +65,7 @@
 pub mod pipeline;
 pub mod report;
 pub mod shadow;
+pub mod state;
 pub mod watch;
 
 use std::future::Future;
@@ -164,14 +180,21 @@ pub async fn run_with(
 }
 
 /// Our heartbeat, every field set (`HEARTBEAT_DATA::default()` would claim
-/// to be armed).
+/// to be armed), active.
 pub fn heartbeat() -> MavMessage {
+    heartbeat_with(MavState::MAV_STATE_ACTIVE)
+}
+
+/// Our heartbeat saying `state`: `ACTIVE` while we watch or fly,
+/// `CRITICAL` while the link, the position or the solver fails us or the
+/// failsafe is on, `STANDBY` while disabled (`CAS_ENABLE` = 0).
+pub fn heartbeat_with(state: MavState) -> MavMessage {
     MavMessage::HEARTBEAT(HEARTBEAT_DATA {
         custom_mode: 0,
         mavtype: MavType::MAV_TYPE_ONBOARD_CONTROLLER,
         autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
         base_mode: MavModeFlag::empty(),
-        system_status: MavState::MAV_STATE_ACTIVE,
+        system_status: state,
         mavlink_version: 3,
     })
 }
@@ -201,6 +224,10 @@ struct Shell {
     tick_repeats: u64,
     separation: SeparationWatch,
     interrupted: report::InterruptionCounts,
+    stream: watch::StreamWatch,
+    state: Option<state::StateFile>,
+    last_reopen: Option<Instant>,
+    solver_failing: bool,
 }
 
 /// The last `CAS_TICK` sent, to repeat for a simulator that lost it.
@@ -254,6 +281,20 @@ pub async fn run_on_link_with(
 ) -> Result<DaemonReport, DaemonError> {
     config.validate()?;
     let controller = pipeline::controller_for(&config)?;
+    let failsafe_after = Duration::from_secs_f64(config.guidance.failsafe_after_s);
+    let state = match config.daemon.state_dir() {
+        Some(dir) => Some(state::StateFile::new(
+            &dir,
+            config.link.autopilot_system_id,
+            config.link.autopilot_component_id,
+        )),
+        None => {
+            warn!(
+                "daemon: no state directory ([daemon] state_dir, $STATE_DIRECTORY or $HOME): a restart will not know whether we held control"
+            );
+            None
+        }
+    };
     let mut shell = Shell {
         link,
         pipeline: Pipeline::new(&config),
@@ -279,17 +320,39 @@ pub async fn run_on_link_with(
         tick_repeats: 0,
         separation: SeparationWatch::default(),
         interrupted: report::InterruptionCounts::default(),
+        stream: watch::StreamWatch::new(failsafe_after),
+        state,
+        last_reopen: None,
+        solver_failing: false,
     };
+    if let Some(f) = &shell.state
+        && f.held_before()
+    {
+        warn!(
+            path = %f.path().display(),
+            "daemon: the last run held control when it stopped; the autopilot's first heartbeat decides whether it is left in the guided mode"
+        );
+        shell
+            .pipeline
+            .recover("the daemon restarted while it held control");
+    }
     let mut heartbeat_timer = interval(shell.config.link.heartbeat_period());
     heartbeat_timer.set_missed_tick_behavior(MissedTickBehavior::Delay);
     let mut housekeeping = interval(HOUSEKEEPING_PERIOD);
     housekeeping.set_missed_tick_behavior(MissedTickBehavior::Delay);
     tokio::pin!(shutdown);
     loop {
+        // Timers before the receive branch: a flood of datagrams must not
+        // starve the heartbeat, the link watch, the keep-alive or the
+        // failsafe (each timer is ready only when due, so they cannot
+        // starve receiving either; tokio's cooperative budget makes a busy
+        // socket yield).
         tokio::select! {
             biased;
             () = &mut shutdown => break,
             joined = wait_solve(&mut shell.solve) => shell.on_solved(joined).await,
+            _ = heartbeat_timer.tick() => shell.send_heartbeat().await,
+            _ = housekeeping.tick() => shell.housekeeping().await,
             received = shell.link.recv_frame() => {
                 match received {
                     Ok(r) => shell.on_received(&r.header, &r.message).await,
@@ -305,11 +368,11 @@ pub async fn run_on_link_with(
                     }
                 }
             }
-            _ = heartbeat_timer.tick() => shell.send_heartbeat().await,
-            _ = housekeeping.tick() => shell.housekeeping().await,
         }
+        shell.record_control();
     }
     shell.shutdown().await;
+    shell.record_control();
     Ok(shell.report())
 }
 
@@ -353,7 +416,9 @@ impl Shell {
                         MavMessage::SET_POSITION_TARGET_LOCAL_NED(_) | MavMessage::COMMAND_INT(_)
                     ) {
                         setpoint = true;
-                        self.last_setpoint = Some(Instant::now());
+                        let now = Instant::now();
+                        self.last_setpoint = Some(now);
+                        self.stream.sent(self.watch.seconds(now));
                     }
                 }
                 Err(LinkError::NoPeer) => debug!("link: nobody to send to yet"),
@@ -368,8 +433,31 @@ impl Shell {
         setpoint
     }
 
+    /// What our heartbeat says of us.
+    fn mav_state(&self) -> MavState {
+        let guidance = self.pipeline.guidance();
+        if !guidance.enabled() {
+            MavState::MAV_STATE_STANDBY
+        } else if self.watch.link.is_lost()
+            || guidance.phase() == crate::guidance::Phase::Failsafe
+            || self.solver_failing
+        {
+            MavState::MAV_STATE_CRITICAL
+        } else {
+            MavState::MAV_STATE_ACTIVE
+        }
+    }
+
+    /// The state file follows whether we hold control.
+    fn record_control(&mut self) {
+        let held = self.pipeline.holds_control();
+        if let Some(f) = &mut self.state {
+            f.record(held);
+        }
+    }
+
     async fn send_heartbeat(&mut self) {
-        match self.link.send(&heartbeat()).await {
+        match self.link.send(&heartbeat_with(self.mav_state())).await {
             Ok(()) => self.heartbeat_sent = true,
             Err(LinkError::NoPeer) => {}
             Err(e) => debug!("link: heartbeat not sent: {e}"),
@@ -563,6 +651,9 @@ impl Shell {
                     self.reset_controller = false;
                 }
                 self.controller = Some(controller);
+                self.solver_failing = result.decision.as_ref().is_some_and(|d| {
+                    d.report.interrupted == Some(crate::mpc::Interruption::SolverFailure)
+                });
                 let messages = self.pipeline.on_step_result(&request, &result);
                 let (step, rest) = split_at_tick(messages);
                 if step.is_empty() {
@@ -580,6 +671,7 @@ impl Shell {
             }
             Err(e) => {
                 error!("control: the solver task failed ({e}); keeping the previous plan");
+                self.solver_failing = true;
                 // The controller went down with the task: a new one is built
                 // at the next step.
                 self.controller = None;
@@ -619,9 +711,12 @@ impl Shell {
             Some(watch::LinkChange::Restored) => {
                 info!("link: the autopilot is back");
                 self.pipeline.on_link_restored();
+                self.last_reopen = None;
             }
             None => {}
         }
+        self.reopen_if_silent(now);
+        self.supervise_stream(now).await;
         let w = &mut self.watch;
         let quiet_since = w.started;
         let due = w
@@ -645,6 +740,69 @@ impl Shell {
         }
         self.keepalive(now).await;
         self.repeat_quiet_tick(now).await;
+    }
+
+    /// A TCP or serial link that has gone silent without an I/O error is
+    /// reopened every link-loss timeout while the loss lasts (an adapter
+    /// that hangs, a TCP peer that vanished without a FIN).
+    fn reopen_if_silent(&mut self, now: Instant) {
+        if !self.watch.link.is_lost() {
+            return;
+        }
+        let url = self.link.url();
+        if !(url.starts_with("tcp") || url.starts_with("serial")) {
+            return;
+        }
+        let due = self
+            .last_reopen
+            .is_none_or(|t| now.duration_since(t) >= LINK_LOSS_TIMEOUT);
+        if due {
+            warn!("link: {url} is silent: reopening it");
+            self.link.disconnect();
+            self.last_reopen = Some(now);
+        }
+    }
+
+    /// The setpoint stream we owe: a failsafe when it has stopped for
+    /// `guidance.failsafe_after_s`, the failsafe's command again each second
+    /// while the autopilot still shows the guided mode.
+    async fn supervise_stream(&mut self, now: Instant) {
+        let now_s = self.watch.seconds(now);
+        let guidance = self.pipeline.guidance();
+        let owed = guidance.owes_setpoints();
+        let failsafe_on = guidance.phase() == crate::guidance::Phase::Failsafe;
+        match self.stream.update(now_s, owed, failsafe_on) {
+            Some(watch::StreamAction::Failsafe { quiet_s }) => {
+                let reason = self.why_quiet(quiet_s);
+                let messages = self.pipeline.failsafe(&reason);
+                self.send_all(messages).await;
+                self.record_control();
+            }
+            Some(watch::StreamAction::Retry) => {
+                let messages = self.pipeline.failsafe_retry();
+                self.send_all(messages).await;
+            }
+            None => {}
+        }
+    }
+
+    /// Why the stream stopped, for the log and the ground station.
+    fn why_quiet(&self, quiet_s: f64) -> String {
+        let lost = self.watch.link.is_lost();
+        let heartbeats = self
+            .last_position
+            .is_some_and(|(_, at)| at.elapsed() < LINK_LOSS_TIMEOUT);
+        if lost && !heartbeats && self.watch.link.heartbeat_ever() {
+            format!("no position for {quiet_s:.1} s")
+        } else if lost {
+            format!("link lost for {quiet_s:.1} s")
+        } else if self.solve.is_some() {
+            format!("the solver is {quiet_s:.1} s late")
+        } else if self.solver_failing {
+            "the solver finds no plan".to_owned()
+        } else {
+            format!("no setpoint for {quiet_s:.1} s")
+        }
     }
 
     /// The last `CAS_TICK` again when nothing has come from the autopilot
@@ -701,7 +859,10 @@ impl Shell {
         if !self.pipeline.holds_control() {
             return;
         }
-        info!("daemon: shutting down while in control: handing back to the mission first");
+        info!(
+            "daemon: shutting down while in control: handing the aircraft to {} first",
+            self.config.guidance.on_failure
+        );
         let deadline = Instant::now() + SHUTDOWN_HANDBACK_WAIT;
         let mut next_request = Instant::now();
         loop {
@@ -723,8 +884,8 @@ impl Shell {
                     // Mission traffic may still want answers; steps do not.
                     self.send_all(incoming.send).await;
                     // Only a heartbeat heard after the request counts.
-                    if incoming.autopilot_heartbeat && self.pipeline.autopilot_in_mission() {
-                        info!("daemon: the autopilot flies its mission again");
+                    if incoming.autopilot_heartbeat && self.pipeline.autopilot_out_of_guided() {
+                        info!("daemon: the autopilot is out of the guided mode");
                         return;
                     }
                 }
@@ -733,7 +894,7 @@ impl Shell {
             }
         }
         warn!(
-            "daemon: the autopilot did not show its mission mode within {} s of the hand-back; exiting anyway",
+            "daemon: the autopilot did not leave the guided mode within {} s of the hand-back; exiting anyway (the state file says we held control, so a restart hands it to the failsafe)",
             SHUTDOWN_HANDBACK_WAIT.as_secs()
         );
     }

@@ -89,6 +89,7 @@ fn snapshot(t_ms: u64, flavour: Autopilot, custom_mode: u32) -> Snapshot {
         own_alt_m: 500.0,
         route: vec![State::new(1500.0, 0.0, 0.0)],
         active_seq: Some(1),
+        reported_seq: Some(1),
         mission_complete: false,
         observations: vec![intruder],
         threats: vec![ThreatInfo {
@@ -638,4 +639,336 @@ fn the_pilot_taking_over_makes_guidance_stand_down() {
         3000,
     );
     assert!(setpoints(&out).is_empty());
+}
+
+/// The mode command among `out`, as `custom_mode` param2 (ArduPilot).
+fn mode_param(out: &[MavMessage]) -> Option<f32> {
+    out.iter().find_map(set_mode_params).map(|p| p.1)
+}
+
+fn status_texts(out: &[MavMessage]) -> Vec<(intentcas::link::dialect::MavSeverity, String)> {
+    out.iter()
+        .filter_map(|m| match m {
+            MavMessage::STATUSTEXT(t) => {
+                Some((t.severity, t.text.to_str().unwrap_or("").to_owned()))
+            }
+            _ => None,
+        })
+        .collect()
+}
+
+/// Engaged in GUIDED at 1 s on the copter.
+fn engaged_copter() -> Guidance {
+    let copter = Autopilot::ArdupilotCopter;
+    let mut g = Guidance::new(settings());
+    let d = turning_decision();
+    let out = g.on_control_step(
+        &snapshot(0, copter, mission_mode(copter)),
+        Some(&d),
+        &conflict_assessment(),
+        0,
+    );
+    assert_eq!(mode_param(&out), Some(4.0), "GUIDED asked");
+    let texts = status_texts(&out);
+    assert!(
+        texts.iter().any(|(_, t)| t.starts_with("CAS avoiding")),
+        "the engagement is told: {texts:?}"
+    );
+    g.on_control_step(
+        &snapshot(1000, copter, guided_mode(copter)),
+        Some(&d),
+        &conflict_assessment(),
+        1000,
+    );
+    assert_eq!(g.phase(), Phase::Engaged);
+    g.take_events();
+    g
+}
+
+#[test]
+fn the_pilots_auto_mid_engagement_is_obeyed_until_the_conflict_clears() {
+    let copter = Autopilot::ArdupilotCopter;
+    let mut g = engaged_copter();
+    let d = turning_decision();
+    // A ground station sets AUTO while we hold GUIDED: the heartbeat shows it.
+    let out = g.on_heartbeat(
+        &autopilot(copter, mission_mode(copter), true),
+        copter,
+        Default::default(),
+        1500,
+    );
+    assert_eq!(g.phase(), Phase::Monitoring, "stood down at the heartbeat");
+    assert_eq!(mode_param(&out), None, "no GUIDED asked again");
+    let texts = status_texts(&out);
+    assert!(
+        texts.iter().any(|(sev, t)| *sev
+            == intentcas::link::dialect::MavSeverity::MAV_SEVERITY_WARNING
+            && t.contains("stood down")),
+        "{texts:?}"
+    );
+    // The conflict goes on: AUTO is a mode we may engage from, but not for
+    // this conflict. COLLISION advisories keep coming.
+    for t in [2000, 3000, 4000] {
+        let out = g.on_control_step(
+            &snapshot(t, copter, mission_mode(copter)),
+            Some(&d),
+            &conflict_assessment(),
+            t,
+        );
+        assert_eq!(mode_param(&out), None, "at {t}: we never fight the pilot");
+        assert!(setpoints(&out).is_empty());
+        assert!(out.iter().any(|m| matches!(m, MavMessage::COLLISION(_))));
+        assert_eq!(g.phase(), Phase::Monitoring);
+    }
+    // Cleared, then a new conflict: we may engage again.
+    g.on_control_step(
+        &snapshot(5000, copter, mission_mode(copter)),
+        Some(&d),
+        &Assessment::clear(),
+        5000,
+    );
+    let out = g.on_control_step(
+        &snapshot(6000, copter, mission_mode(copter)),
+        Some(&d),
+        &conflict_assessment(),
+        6000,
+    );
+    assert_eq!(mode_param(&out), Some(4.0), "a new conflict engages");
+    assert_eq!(g.counters().stand_downs, 1);
+}
+
+#[test]
+fn a_ground_stations_guided_target_is_never_streamed_over() {
+    let copter = Autopilot::ArdupilotCopter;
+    // Engaged, then a GCS sends its own target: the mode stays GUIDED.
+    let mut g = engaged_copter();
+    let out = g.on_foreign_command("its own position target", (255, 190), 1500);
+    assert_eq!(g.phase(), Phase::Monitoring);
+    assert!(!g.is_streaming());
+    assert!(
+        status_texts(&out)
+            .iter()
+            .any(|(_, t)| t.contains("255/190"))
+    );
+    let d = turning_decision();
+    let out = g.on_control_step(
+        &snapshot(2000, copter, guided_mode(copter)),
+        Some(&d),
+        &conflict_assessment(),
+        2000,
+    );
+    assert!(setpoints(&out).is_empty(), "nothing streamed over the GCS");
+    assert_eq!(mode_param(&out), None);
+    // And an aircraft a GCS put in GUIDED is never taken: GUIDED is not a
+    // mode of engage_from.
+    let mut fresh = Guidance::new(settings());
+    let out = fresh.on_control_step(
+        &snapshot(0, copter, guided_mode(copter)),
+        Some(&d),
+        &conflict_assessment(),
+        0,
+    );
+    assert!(setpoints(&out).is_empty());
+    assert_eq!(mode_param(&out), None);
+    assert_eq!(fresh.phase(), Phase::Monitoring);
+}
+
+#[test]
+fn engage_from_names_the_modes_control_may_be_taken_from() {
+    let copter = Autopilot::ArdupilotCopter;
+    let d = turning_decision();
+    let mut c = config();
+    c.guidance.engage_from = vec!["mission".into(), "LOITER".into()];
+    c.validate().unwrap();
+    let mut g = Guidance::new(GuidanceSettings::from_config(&c));
+    let out = g.on_control_step(&snapshot(0, copter, 5), Some(&d), &conflict_assessment(), 0);
+    assert_eq!(mode_param(&out), Some(4.0), "taken from LOITER");
+    // Handed back to LOITER, not AUTO, and no mission item is set.
+    g.on_control_step(
+        &snapshot(1000, copter, guided_mode(copter)),
+        Some(&d),
+        &conflict_assessment(),
+        1000,
+    );
+    let mut out = Vec::new();
+    for k in 0..settings().clear_steps as u64 {
+        let t = 2000 + 1000 * k;
+        out = g.on_control_step(
+            &snapshot(t, copter, guided_mode(copter)),
+            Some(&d),
+            &Assessment::clear(),
+            t,
+        );
+    }
+    assert_eq!(g.phase(), Phase::HandingBack);
+    assert_eq!(mode_param(&out), Some(5.0), "back to LOITER");
+    assert!(out.iter().all(|m| !matches!(m, MavMessage::COMMAND_LONG(c) if c.command == MavCmd::MAV_CMD_DO_SET_MISSION_CURRENT)));
+    // The guided mode is refused as a mode to engage from.
+    c.guidance.engage_from = vec!["GUIDED".into()];
+    let e = c.validate().unwrap_err().to_string();
+    assert!(e.contains("guidance.engage_from"), "{e}");
+    c.guidance.engage_from = vec!["WARP".into()];
+    assert!(c.validate().unwrap_err().to_string().contains("WARP"));
+}
+
+#[test]
+fn a_failsafe_asks_for_on_failure_until_the_heartbeat_shows_it() {
+    use intentcas::config::FailureAction;
+    for (action, flavour_, expect) in [
+        (FailureAction::Resume, Autopilot::ArdupilotCopter, 3.0),
+        (FailureAction::Loiter, Autopilot::ArdupilotCopter, 5.0),
+        (FailureAction::Rtl, Autopilot::ArdupilotCopter, 6.0),
+        (FailureAction::Land, Autopilot::ArdupilotCopter, 9.0),
+        (FailureAction::Loiter, Autopilot::ArdupilotPlane, 12.0),
+        (FailureAction::Rtl, Autopilot::Px4, 4.0),
+    ] {
+        let mut c = config();
+        c.link.autopilot = flavour_;
+        c.guidance.on_failure = action;
+        c.validate().unwrap();
+        let mut g = Guidance::new(GuidanceSettings::from_config(&c));
+        let d = turning_decision();
+        for t in [0, 1000] {
+            let mode = if t == 0 {
+                mission_mode(flavour_)
+            } else {
+                guided_mode(flavour_)
+            };
+            g.on_control_step(
+                &snapshot(t, flavour_, mode),
+                Some(&d),
+                &conflict_assessment(),
+                t,
+            );
+        }
+        let point = intentcas::guidance::MissionPoint {
+            active_seq: Some(2),
+            reported_seq: Some(1),
+        };
+        let out = g.failsafe("no position for 2.0 s", flavour_, point, 1500);
+        assert_eq!(g.phase(), Phase::Failsafe, "{action}");
+        assert!(!g.is_streaming());
+        assert!(g.holds_control());
+        assert_eq!(mode_param(&out), Some(expect), "{action} on {flavour_}");
+        if action == FailureAction::Resume {
+            // A GCS moved the mission (1 at engagement is still 1): our item 2.
+            assert!(out.iter().any(|m| matches!(m, MavMessage::COMMAND_LONG(c) if c.command == MavCmd::MAV_CMD_DO_SET_MISSION_CURRENT && c.param1 == 2.0)));
+        }
+        assert!(
+            status_texts(&out).iter().any(
+                |(sev, _)| *sev == intentcas::link::dialect::MavSeverity::MAV_SEVERITY_CRITICAL
+            )
+        );
+        // Still GUIDED: asked again; then out of it: done.
+        let again = g.failsafe_retry(point, 2500);
+        assert_eq!(mode_param(&again), Some(expect));
+        g.on_heartbeat(
+            &autopilot(flavour_, guided_mode(flavour_), true),
+            flavour_,
+            point,
+            2600,
+        );
+        assert_eq!(g.phase(), Phase::Failsafe);
+        let custom = intentcas::guidance::flavour::failsafe_mode(flavour_, action).unwrap();
+        g.on_heartbeat(&autopilot(flavour_, custom, true), flavour_, point, 3600);
+        assert_eq!(g.phase(), Phase::Monitoring, "{action} on {flavour_}");
+        assert!(!g.holds_control());
+        assert_eq!(g.counters().failsafes_confirmed, 1);
+    }
+    // ArduPlane cannot land where it is: refused at load.
+    let mut c = config();
+    c.link.autopilot = Autopilot::ArdupilotPlane;
+    c.guidance.on_failure = FailureAction::Land;
+    assert!(
+        c.validate()
+            .unwrap_err()
+            .to_string()
+            .contains("guidance.on_failure")
+    );
+}
+
+#[test]
+fn a_ground_station_moving_the_mission_wins_the_hand_back() {
+    let copter = Autopilot::ArdupilotCopter;
+    let d = turning_decision();
+    let mut g = engaged_copter();
+    let mut out = Vec::new();
+    for k in 0..settings().clear_steps as u64 {
+        let t = 2000 + 1000 * k;
+        let mut snap = snapshot(t, copter, guided_mode(copter));
+        // We flew past item 1 (our progress says 2); the GCS set item 4.
+        snap.active_seq = Some(4);
+        snap.reported_seq = Some(4);
+        out = g.on_control_step(&snap, Some(&d), &Assessment::clear(), t);
+    }
+    assert_eq!(g.phase(), Phase::HandingBack);
+    assert_eq!(mode_param(&out), Some(3.0));
+    assert!(
+        out.iter().all(|m| !matches!(m, MavMessage::COMMAND_LONG(c) if c.command == MavCmd::MAV_CMD_DO_SET_MISSION_CURRENT)),
+        "the autopilot's own item (the GCS's choice) stands: {out:?}"
+    );
+}
+
+#[test]
+fn after_a_restart_the_first_heartbeat_decides() {
+    let copter = Autopilot::ArdupilotCopter;
+    // Left in GUIDED: the failsafe.
+    let mut g = Guidance::new(settings());
+    g.recover("the daemon restarted while it held control");
+    assert!(g.holds_control());
+    let out = g.on_heartbeat(
+        &autopilot(copter, guided_mode(copter), true),
+        copter,
+        Default::default(),
+        100,
+    );
+    assert_eq!(mode_param(&out), Some(3.0), "resume the mission");
+    assert_eq!(g.phase(), Phase::Failsafe);
+    // Not in GUIDED: nothing to do.
+    let mut g = Guidance::new(settings());
+    g.recover("the daemon restarted while it held control");
+    let out = g.on_heartbeat(
+        &autopilot(copter, mission_mode(copter), true),
+        copter,
+        Default::default(),
+        100,
+    );
+    assert!(out.is_empty());
+    assert!(!g.holds_control());
+}
+
+#[test]
+fn disabled_never_engages_and_hands_back_if_in_control() {
+    let copter = Autopilot::ArdupilotCopter;
+    let d = turning_decision();
+    let mut g = engaged_copter();
+    let out = g.set_enabled(false, copter, Default::default(), 1500);
+    assert_eq!(g.phase(), Phase::HandingBack);
+    assert_eq!(mode_param(&out), Some(3.0), "AUTO again");
+    g.on_heartbeat(
+        &autopilot(copter, mission_mode(copter), true),
+        copter,
+        Default::default(),
+        2500,
+    );
+    assert_eq!(g.phase(), Phase::Monitoring);
+    let out = g.on_control_step(
+        &snapshot(3000, copter, mission_mode(copter)),
+        Some(&d),
+        &conflict_assessment(),
+        3000,
+    );
+    assert_eq!(mode_param(&out), None, "disabled: never engages");
+    assert!(
+        out.iter().any(|m| matches!(m, MavMessage::COLLISION(_))),
+        "still advises"
+    );
+    g.set_enabled(true, copter, Default::default(), 4000);
+    let out = g.on_control_step(
+        &snapshot(5000, copter, mission_mode(copter)),
+        Some(&d),
+        &conflict_assessment(),
+        5000,
+    );
+    assert_eq!(mode_param(&out), Some(4.0));
 }

@@ -27,7 +27,7 @@ use tracing::{info, warn};
 
 use crate::config::{Autopilot, Config};
 use crate::control::{ControlError, Controller, Decision};
-use crate::guidance::{Assessment, Guidance, GuidanceEvent, GuidanceSettings};
+use crate::guidance::{Assessment, Guidance, GuidanceEvent, GuidanceSettings, MissionPoint};
 use crate::link::dialect::{MavAutopilot, NAMED_VALUE_FLOAT_DATA};
 use crate::link::mission::{MissionClient, MissionListener, MissionSettings};
 use crate::link::{MavHeader, MavMessage};
@@ -169,6 +169,10 @@ pub struct Pipeline {
     prediction_fallbacks: u64,
     shadow: ShadowWatch,
     last_step_ms: u64,
+    /// Steps in a row whose computation failed (no plan at all).
+    failed_steps: u32,
+    /// That many failed steps while we hold control call for the failsafe.
+    failsafe_after_steps: u32,
 }
 
 impl Pipeline {
@@ -214,6 +218,11 @@ impl Pipeline {
             prediction_fallbacks: 0,
             shadow: ShadowWatch::default(),
             last_step_ms: 0,
+            failed_steps: 0,
+            failsafe_after_steps: ((config.guidance.failsafe_after_s
+                / config.controller.sample_time_s)
+                .ceil() as u32)
+                .max(1),
         }
     }
 
@@ -247,6 +256,24 @@ impl Pipeline {
         out.own_position = applied.own_position.is_some();
         if applied.clock_reset {
             self.on_clock_reset(now, &mut out);
+        }
+        if applied.autopilot_heartbeat
+            && let Some(status) = self.world.autopilot().copied()
+        {
+            let at = self.mission_point(now);
+            let flavour = self.world.flavour();
+            out.send
+                .extend(self.guidance.on_heartbeat(&status, flavour, at, now));
+            self.record_events();
+        }
+        if let Some(what) = self.foreign_command(header, message) {
+            let from = (
+                u8::try_from(header.system_id).unwrap_or(u8::MAX),
+                header.component_id,
+            );
+            out.send
+                .extend(self.guidance.on_foreign_command(&what, from, now));
+            self.record_events();
         }
         if applied.autopilot_heartbeat && !self.own_mission_started {
             let home = self
@@ -338,6 +365,109 @@ impl Pipeline {
         out
     }
 
+    /// Where the own mission stands at `t_ms`, for a hand-back or failsafe.
+    fn mission_point(&self, t_ms: u64) -> MissionPoint {
+        self.world
+            .snapshot(t_ms)
+            .map_or_else(MissionPoint::default, |s| MissionPoint::of(&s))
+    }
+
+    /// `Some(what)` when `message` is another station's command that takes
+    /// the autopilot over: a position or attitude target, a guided waypoint,
+    /// a reposition or a mode change, addressed to the autopilot, from
+    /// anyone but us (a ground station through a router, a second companion).
+    fn foreign_command(&self, header: &MavHeader, message: &MavMessage) -> Option<String> {
+        use crate::link::dialect::MavCmd;
+        use mavlink::Message as _;
+        let settings = self.world.settings();
+        let me = settings.identity;
+        if header.system_id == u32::from(me.system_id) && header.component_id == me.component_id {
+            return None;
+        }
+        let from_autopilot = header.system_id == u32::from(settings.autopilot_system_id)
+            && header.component_id == settings.autopilot_component_id;
+        if from_autopilot {
+            return None;
+        }
+        let to_autopilot = message.target_system_id() == Some(settings.autopilot_system_id)
+            && matches!(message.target_component_id(), Some(c) if c == 0 || c == settings.autopilot_component_id);
+        if !to_autopilot {
+            return None;
+        }
+        let command = |c: MavCmd| -> Option<String> {
+            matches!(
+                c,
+                MavCmd::MAV_CMD_DO_SET_MODE
+                    | MavCmd::MAV_CMD_DO_REPOSITION
+                    | MavCmd::MAV_CMD_NAV_WAYPOINT
+                    | MavCmd::MAV_CMD_NAV_LOITER_UNLIM
+                    | MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH
+                    | MavCmd::MAV_CMD_NAV_LAND
+                    | MavCmd::MAV_CMD_DO_PAUSE_CONTINUE
+                    | MavCmd::MAV_CMD_MISSION_START
+                    | MavCmd::MAV_CMD_GUIDED_CHANGE_HEADING
+                    | MavCmd::MAV_CMD_GUIDED_CHANGE_SPEED
+                    | MavCmd::MAV_CMD_GUIDED_CHANGE_ALTITUDE
+            )
+            .then(|| format!("{c:?}"))
+        };
+        #[allow(deprecated)] // MISSION_ITEM and SET_MODE: still spoken by ground stations
+        match message {
+            MavMessage::SET_POSITION_TARGET_LOCAL_NED(_) => {
+                Some("its own position target (SET_POSITION_TARGET_LOCAL_NED)".to_owned())
+            }
+            MavMessage::SET_POSITION_TARGET_GLOBAL_INT(_) => {
+                Some("its own position target (SET_POSITION_TARGET_GLOBAL_INT)".to_owned())
+            }
+            MavMessage::SET_ATTITUDE_TARGET(_) => Some("an attitude target".to_owned()),
+            MavMessage::SET_MODE(_) => Some("a mode change (SET_MODE)".to_owned()),
+            // `current = 2`: ArduPilot's "guided mode waypoint" (fly to here).
+            MavMessage::MISSION_ITEM_INT(m) if m.current == 2 => {
+                Some("a guided waypoint (MISSION_ITEM_INT current = 2)".to_owned())
+            }
+            MavMessage::MISSION_ITEM(m) if m.current == 2 => {
+                Some("a guided waypoint (MISSION_ITEM current = 2)".to_owned())
+            }
+            MavMessage::COMMAND_LONG(c) => command(c.command),
+            MavMessage::COMMAND_INT(c) => command(c.command),
+            _ => None,
+        }
+    }
+
+    /// We cannot keep streaming valid setpoints (`reason`): hand the
+    /// aircraft to `guidance.on_failure` if we hold control.
+    pub fn failsafe(&mut self, reason: &str) -> Vec<MavMessage> {
+        let t = self.world.vehicle_time_ms().unwrap_or(self.last_step_ms);
+        let at = self.mission_point(t);
+        let out = self.guidance.failsafe(reason, self.world.flavour(), at, t);
+        self.record_events();
+        out
+    }
+
+    /// The failsafe's mode command again, while it is on.
+    pub fn failsafe_retry(&mut self) -> Vec<MavMessage> {
+        let t = self.world.vehicle_time_ms().unwrap_or(self.last_step_ms);
+        let at = self.mission_point(t);
+        self.guidance.failsafe_retry(at, t)
+    }
+
+    /// `CAS_ENABLE` changed: disabling while in control hands back.
+    pub fn set_enabled(&mut self, enabled: bool) -> Vec<MavMessage> {
+        let t = self.world.vehicle_time_ms().unwrap_or(self.last_step_ms);
+        let at = self.mission_point(t);
+        let out = self
+            .guidance
+            .set_enabled(enabled, self.world.flavour(), at, t);
+        self.record_events();
+        out
+    }
+
+    /// We held control when we last ran: the first heartbeat decides
+    /// whether the aircraft was left in the guided mode.
+    pub fn recover(&mut self, why: &str) {
+        self.guidance.recover(why);
+    }
+
     fn on_clock_reset(&mut self, now: u64, out: &mut Incoming) {
         if self.guidance.holds_control() {
             self.close_engagement(self.last_step_ms);
@@ -409,6 +539,7 @@ impl Pipeline {
         self.in_flight = None;
         self.control_steps += 1;
         self.last_step_ms = request.t_ms;
+        self.failed_steps = 0;
         if let Some(d) = &result.decision {
             self.solves += 1;
             self.solve_ms.push(d.report.wall_ms);
@@ -445,7 +576,12 @@ impl Pipeline {
         }
         self.in_flight = None;
         self.control_steps += 1;
+        self.failed_steps += 1;
         let mut out: Vec<MavMessage> = Vec::new();
+        if self.guidance.owes_setpoints() && self.failed_steps >= self.failsafe_after_steps {
+            let reason = format!("the solver found no plan for {} steps", self.failed_steps);
+            out.extend(self.failsafe(&reason));
+        }
         if self.guidance.is_streaming() {
             out.extend(self.guidance.setpoint(t_ms));
         }
@@ -464,7 +600,9 @@ impl Pipeline {
                         });
                     }
                 }
-                GuidanceEvent::HandedBack { at_ms } | GuidanceEvent::StoodDown { at_ms, .. } => {
+                GuidanceEvent::HandedBack { at_ms }
+                | GuidanceEvent::StoodDown { at_ms, .. }
+                | GuidanceEvent::Failsafe { at_ms, .. } => {
                     self.close_engagement(at_ms);
                 }
             }
@@ -499,7 +637,7 @@ impl Pipeline {
         self.guidance.on_setpoint_tick(t_ms)
     }
 
-    /// Hand back now if we hold control (shutdown).
+    /// Shutdown: hand the aircraft to `guidance.on_failure` now if we hold control.
     pub fn hand_back(&mut self) -> Vec<MavMessage> {
         let t = self.world.vehicle_time_ms().unwrap_or(self.last_step_ms);
         let Some(snapshot) = self.world.snapshot(t) else {
@@ -510,12 +648,13 @@ impl Pipeline {
         out
     }
 
-    /// True once the autopilot shows its mission mode (after a hand-back).
-    pub fn autopilot_in_mission(&self) -> bool {
+    /// True once the autopilot shows a mode other than the guided one
+    /// (after a hand-back or failsafe).
+    pub fn autopilot_out_of_guided(&self) -> bool {
         let flavour = self.world.flavour();
         self.world.autopilot().is_some_and(|a| {
             crate::guidance::flavour::mode_of(flavour, a.custom_mode)
-                == crate::guidance::FlightMode::Mission
+                != crate::guidance::FlightMode::Guided
         })
     }
 

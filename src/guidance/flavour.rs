@@ -24,7 +24,7 @@
 //! Units: setpoints in m/s and rad/s in the local NED frame; commands in
 //! the units MAVLink defines for them (degrees for the plane heading).
 
-use crate::config::Autopilot;
+use crate::config::{Autopilot, FailureAction};
 use crate::link::MavMessage;
 use crate::link::dialect::{
     COMMAND_INT_DATA, COMMAND_LONG_DATA, MavCmd, MavFrame, MavModeFlag, PositionTargetTypemask,
@@ -94,6 +94,107 @@ pub fn mode_of(flavour: Autopilot, custom_mode: u32) -> FlightMode {
     }
 }
 
+/// ArduCopter's modes by name (`Copter::Mode::Number`, ArduCopter/mode.h).
+const COPTER_MODES: &[(&str, u32)] = &[
+    ("STABILIZE", 0),
+    ("ACRO", 1),
+    ("ALT_HOLD", 2),
+    ("AUTO", COPTER_AUTO),
+    ("GUIDED", COPTER_GUIDED),
+    ("LOITER", 5),
+    ("RTL", 6),
+    ("CIRCLE", 7),
+    ("LAND", 9),
+    ("DRIFT", 11),
+    ("SPORT", 13),
+    ("POSHOLD", 16),
+    ("BRAKE", 17),
+    ("SMART_RTL", 21),
+];
+/// ArduPlane's modes by name (`Mode::Number`, ArduPlane/mode.h).
+const PLANE_MODES: &[(&str, u32)] = &[
+    ("MANUAL", 0),
+    ("CIRCLE", 1),
+    ("STABILIZE", 2),
+    ("FBWA", 5),
+    ("FBWB", 6),
+    ("CRUISE", 7),
+    ("AUTO", PLANE_AUTO),
+    ("RTL", 11),
+    ("LOITER", 12),
+    ("GUIDED", PLANE_GUIDED),
+    ("QLOITER", 19),
+    ("QLAND", 20),
+];
+/// PX4's modes by name (`px4_custom_mode.h`: main mode, AUTO sub mode).
+const PX4_MODES: &[(&str, u32)] = &[
+    ("MANUAL", px4_custom_mode(1, 0)),
+    ("ALTCTL", px4_custom_mode(2, 0)),
+    ("POSCTL", px4_custom_mode(3, 0)),
+    ("TAKEOFF", px4_custom_mode(PX4_MAIN_AUTO, 2)),
+    ("HOLD", px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_LOITER)),
+    ("MISSION", px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_MISSION)),
+    ("RTL", px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_RTL)),
+    ("LAND", px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_LAND)),
+    ("OFFBOARD", px4_custom_mode(PX4_MAIN_OFFBOARD, 0)),
+];
+/// PX4 AUTO sub mode LOITER (HOLD).
+pub const PX4_SUB_LOITER: u8 = 3;
+/// PX4 AUTO sub mode RTL.
+pub const PX4_SUB_RTL: u8 = 5;
+/// PX4 AUTO sub mode LAND.
+pub const PX4_SUB_LAND: u8 = 6;
+
+fn mode_table(flavour: Autopilot) -> &'static [(&'static str, u32)] {
+    match flavour {
+        Autopilot::ArdupilotCopter => COPTER_MODES,
+        Autopilot::ArdupilotPlane => PLANE_MODES,
+        Autopilot::Px4 => PX4_MODES,
+    }
+}
+
+/// The `custom_mode` of a mode named as in `guidance.engage_from`:
+/// [`crate::config::MISSION_MODE_NAME`] or the flavour's own name of it
+/// (case-insensitive); `None` when the flavour has no such mode.
+pub fn mode_by_name(flavour: Autopilot, name: &str) -> Option<u32> {
+    if name.eq_ignore_ascii_case(crate::config::MISSION_MODE_NAME) {
+        return mode_table(flavour)
+            .iter()
+            .map(|(_, m)| *m)
+            .find(|m| mode_of(flavour, *m) == FlightMode::Mission);
+    }
+    let name = if flavour == Autopilot::Px4 && name.eq_ignore_ascii_case("LOITER") {
+        "HOLD"
+    } else {
+        name
+    };
+    mode_table(flavour)
+        .iter()
+        .find(|(n, _)| n.eq_ignore_ascii_case(name))
+        .map(|(_, m)| *m)
+}
+
+/// The mode names `flavour` knows, for error messages.
+pub fn mode_names(flavour: Autopilot) -> Vec<&'static str> {
+    std::iter::once(crate::config::MISSION_MODE_NAME)
+        .chain(mode_table(flavour).iter().map(|(n, _)| *n))
+        .collect()
+}
+
+/// The `custom_mode` the failsafe `action` asks of `flavour`; `None` when it
+/// has none (ArduPlane cannot land where it is).
+pub fn failsafe_mode(flavour: Autopilot, action: FailureAction) -> Option<u32> {
+    let name = match (flavour, action) {
+        (_, FailureAction::Resume) => crate::config::MISSION_MODE_NAME,
+        (Autopilot::Px4, FailureAction::Loiter) => "HOLD",
+        (_, FailureAction::Loiter) => "LOITER",
+        (_, FailureAction::Rtl) => "RTL",
+        (Autopilot::ArdupilotPlane, FailureAction::Land) => return None,
+        (_, FailureAction::Land) => "LAND",
+    };
+    mode_by_name(flavour, name)
+}
+
 /// The name of a mode for logs.
 pub fn mode_name(flavour: Autopilot, mode: FlightMode) -> String {
     match (flavour, mode) {
@@ -101,10 +202,13 @@ pub fn mode_name(flavour: Autopilot, mode: FlightMode) -> String {
         (Autopilot::Px4, FlightMode::Guided) => "OFFBOARD".to_owned(),
         (_, FlightMode::Mission) => "AUTO".to_owned(),
         (_, FlightMode::Guided) => "GUIDED".to_owned(),
-        (Autopilot::Px4, FlightMode::Other(m)) => {
-            format!("main {} sub {}", (m >> 16) & 0xFF, (m >> 24) & 0xFF)
-        }
-        (_, FlightMode::Other(m)) => format!("mode {m}"),
+        (f, FlightMode::Other(m)) => match mode_table(f).iter().find(|(_, c)| *c == m) {
+            Some((name, _)) => (*name).to_owned(),
+            None if f == Autopilot::Px4 => {
+                format!("main {} sub {}", (m >> 16) & 0xFF, (m >> 24) & 0xFF)
+            }
+            None => format!("mode {m}"),
+        },
     }
 }
 
@@ -134,12 +238,15 @@ fn command_long(target: Target, command: MavCmd, params: [f32; 7]) -> MavMessage
     })
 }
 
-/// `MAV_CMD_DO_SET_MODE` to the mission or the guided mode of `flavour`;
-/// `None` for [`FlightMode::Other`], which we never ask for.
+/// `MAV_CMD_DO_SET_MODE` to `mode` of `flavour` (an [`FlightMode::Other`]
+/// by its `custom_mode`: the failsafe's LOITER, RTL or LAND).
 pub fn set_mode(flavour: Autopilot, mode: FlightMode, target: Target) -> Option<MavMessage> {
     let custom = f32::from(MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.bits());
     let (param2, param3) = match (flavour, mode) {
-        (_, FlightMode::Other(_)) => return None,
+        (Autopilot::Px4, FlightMode::Other(m)) => {
+            (((m >> 16) & 0xFF) as f32, ((m >> 24) & 0xFF) as f32)
+        }
+        (_, FlightMode::Other(m)) => (m as f32, 0.0),
         (Autopilot::ArdupilotCopter, FlightMode::Mission) => (COPTER_AUTO as f32, 0.0),
         (Autopilot::ArdupilotCopter, FlightMode::Guided) => (COPTER_GUIDED as f32, 0.0),
         (Autopilot::ArdupilotPlane, FlightMode::Mission) => (PLANE_AUTO as f32, 0.0),

@@ -48,6 +48,9 @@ pub struct Snapshot {
     pub route: Vec<State>,
     /// Sequence number of the active mission item (the resume point).
     pub active_seq: Option<u16>,
+    /// The active item as the autopilot last reported it (`MISSION_CURRENT`),
+    /// without the progress we track while in control.
+    pub reported_seq: Option<u16>,
     /// The mission says it is complete.
     pub mission_complete: bool,
     /// The nearest intruders in the vertical band, nearest first, at most
@@ -100,6 +103,7 @@ impl World {
             own_alt_m: own.alt_m,
             route,
             active_seq,
+            reported_seq: self.mission_current.map(|(seq, _)| seq),
             mission_complete,
             observations,
             threats,
