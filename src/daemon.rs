@@ -47,6 +47,7 @@
 //! timeout are wall time, so a simulator far slower than real time looks
 //! like a lost link.
 
+pub mod params;
 pub mod pipeline;
 pub mod report;
 pub mod shadow;

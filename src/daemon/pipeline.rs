@@ -34,6 +34,7 @@ use crate::link::{MavHeader, MavMessage};
 use crate::model::State;
 use crate::world::{Snapshot, World, WorldSettings};
 
+use super::params::{ParamServer, ParamValues, is_param_message};
 use super::report::{DaemonReport, Engagement, MissionReport, Samples, StatusCounts};
 use super::shadow::ShadowWatch;
 
@@ -88,6 +89,8 @@ pub struct Incoming {
     pub own_position: bool,
     /// The vehicle clock went backwards: reset the controller.
     pub clock_reset: bool,
+    /// A ground station set `CAS_ENABLE` to this (see [`super::params`]).
+    pub enable_changed: Option<bool>,
 }
 
 /// One control step's work: prediction, trees, MPC, conflict assessment.
@@ -169,6 +172,8 @@ pub struct Pipeline {
     prediction_fallbacks: u64,
     shadow: ShadowWatch,
     last_step_ms: u64,
+    /// The parameter protocol of our component.
+    params: ParamServer,
 }
 
 impl Pipeline {
@@ -214,7 +219,27 @@ impl Pipeline {
             prediction_fallbacks: 0,
             shadow: ShadowWatch::default(),
             last_step_ms: 0,
+            // ---- parameter protocol (params.rs) ----
+            // CAS_FAILSAFE: 0 (resume) until guidance.on_failure exists;
+            // then its index (0 resume, 1 loiter, 2 rtl, 3 land).
+            params: ParamServer::new(
+                crate::link::Identity {
+                    system_id: config.link.system_id,
+                    component_id: config.link.component_id,
+                },
+                ParamValues::from_config(config, 0),
+            ),
         }
+    }
+
+    /// The parameters of our component.
+    pub fn params(&self) -> &ParamServer {
+        &self.params
+    }
+
+    /// The parameters, to restore a persisted `CAS_ENABLE`.
+    pub fn params_mut(&mut self) -> &mut ParamServer {
+        &mut self.params
     }
 
     /// The world model.
@@ -240,6 +265,13 @@ impl Pipeline {
     /// Takes in one received message.
     pub fn on_message(&mut self, header: &MavHeader, message: &MavMessage) -> Incoming {
         let mut out = Incoming::default();
+        // ---- parameter protocol (params.rs) ----
+        if is_param_message(message) {
+            let p = self.params.on_message(header, message);
+            out.send.extend(p.send);
+            out.enable_changed = p.enable_changed;
+        }
+        // ---- end parameter protocol ----
         let now = self.world.vehicle_time_ms().unwrap_or(0);
         let applied = self.world.apply(header, message, now);
         let now = self.world.vehicle_time_ms().unwrap_or(now);
