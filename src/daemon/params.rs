@@ -257,22 +257,21 @@ impl ParamServer {
         {
             return out;
         }
+        let (system, component) = match message {
+            MavMessage::PARAM_REQUEST_LIST(r) => (r.target_system, r.target_component),
+            MavMessage::PARAM_REQUEST_READ(r) => (r.target_system, r.target_component),
+            MavMessage::PARAM_SET(s) => (s.target_system, s.target_component),
+            _ => return out,
+        };
+        let Some(addressed) = self.addressed(system, component) else {
+            return out;
+        };
         match message {
-            MavMessage::PARAM_REQUEST_LIST(r) => {
-                if self.addressed(r.target_system, r.target_component).is_some() {
-                    out.send = Param::ALL.iter().map(|&p| self.param_value(p)).collect();
-                }
+            MavMessage::PARAM_REQUEST_LIST(_) => {
+                out.send = Param::ALL.iter().map(|&p| self.param_value(p)).collect();
             }
-            MavMessage::PARAM_REQUEST_READ(r) => {
-                if let Some(addressed) = self.addressed(r.target_system, r.target_component) {
-                    self.read(header, r, addressed, &mut out);
-                }
-            }
-            MavMessage::PARAM_SET(s) => {
-                if let Some(addressed) = self.addressed(s.target_system, s.target_component) {
-                    self.set(header, s, addressed, &mut out);
-                }
-            }
+            MavMessage::PARAM_REQUEST_READ(r) => self.read(header, r, addressed, &mut out),
+            MavMessage::PARAM_SET(s) => self.set(header, s, addressed, &mut out),
             _ => {}
         }
         out
@@ -538,7 +537,11 @@ mod tests {
         // Nothing to answer with: no answer.
         assert!(s.on_message(&gcs(), &read_index(5, "")).send.is_empty());
         assert!(s.on_message(&gcs(), &read_index(-2, "")).send.is_empty());
-        assert!(s.on_message(&gcs(), &read_name("WPNAV_SPEED")).send.is_empty());
+        assert!(
+            s.on_message(&gcs(), &read_name("WPNAV_SPEED"))
+                .send
+                .is_empty()
+        );
     }
 
     #[test]
