@@ -34,6 +34,7 @@ use crate::link::{MavHeader, MavMessage};
 use crate::model::State;
 use crate::world::{Snapshot, World, WorldSettings};
 
+use super::params::{ParamServer, ParamValues, is_param_message};
 use super::report::{DaemonReport, Engagement, MissionReport, Samples, StatusCounts};
 use super::shadow::ShadowWatch;
 
@@ -88,6 +89,8 @@ pub struct Incoming {
     pub own_position: bool,
     /// The vehicle clock went backwards: reset the controller.
     pub clock_reset: bool,
+    /// A ground station set `CAS_ENABLE` to this (see [`super::params`]).
+    pub enable_changed: Option<bool>,
 }
 
 /// One control step's work: prediction, trees, MPC, conflict assessment.
@@ -173,6 +176,8 @@ pub struct Pipeline {
     failed_steps: u32,
     /// That many failed steps while we hold control call for the failsafe.
     failsafe_after_steps: u32,
+    /// The parameter protocol of our component.
+    params: ParamServer,
 }
 
 impl Pipeline {
@@ -223,7 +228,24 @@ impl Pipeline {
                 / config.controller.sample_time_s)
                 .ceil() as u32)
                 .max(1),
+            params: ParamServer::new(
+                crate::link::Identity {
+                    system_id: config.link.system_id,
+                    component_id: config.link.component_id,
+                },
+                ParamValues::from_config(config, config.guidance.on_failure.index()),
+            ),
         }
+    }
+
+    /// The parameters of our component.
+    pub fn params(&self) -> &ParamServer {
+        &self.params
+    }
+
+    /// The parameters, to restore a persisted `CAS_ENABLE`.
+    pub fn params_mut(&mut self) -> &mut ParamServer {
+        &mut self.params
     }
 
     /// The world model.
@@ -249,6 +271,17 @@ impl Pipeline {
     /// Takes in one received message.
     pub fn on_message(&mut self, header: &MavHeader, message: &MavMessage) -> Incoming {
         let mut out = Incoming::default();
+        // ---- parameter protocol (params.rs) ----
+        if is_param_message(message) {
+            let p = self.params.on_message(header, message);
+            out.send.extend(p.send);
+            out.enable_changed = p.enable_changed;
+            if let Some(enabled) = p.enable_changed {
+                let sent = self.set_enabled(enabled);
+                out.send.extend(sent);
+            }
+        }
+        // ---- end parameter protocol ----
         let now = self.world.vehicle_time_ms().unwrap_or(0);
         let applied = self.world.apply(header, message, now);
         let now = self.world.vehicle_time_ms().unwrap_or(now);
