@@ -14,7 +14,8 @@ use intentcas::geo::{Geodetic, LocalFrame};
 use intentcas::link::dialect::{
     ADSB_VEHICLE_DATA, AdsbAltitudeType, AdsbFlags, COMMAND_ACK_DATA, GLOBAL_POSITION_INT_DATA,
     HEARTBEAT_DATA, MISSION_COUNT_DATA, MISSION_CURRENT_DATA, MISSION_ITEM_INT_DATA, MavAutopilot,
-    MavCmd, MavFrame, MavMissionType, MavModeFlag, MavResult, MavState, MavType, MissionState,
+    MavCmd, MavFrame, MavMissionType, MavModeFlag, MavResult, MavSeverity, MavState, MavType,
+    MissionState,
 };
 use intentcas::link::{Identity, Link, MavMessage};
 use intentcas::model::{Point, State, bearing, wrap_angle, wrap_heading};
@@ -50,6 +51,8 @@ struct Record {
     setpoint_wall: Vec<Instant>,
     cas_ticks: Vec<u32>,
     collisions: u32,
+    /// STATUSTEXTs for the ground station, with their severity.
+    status_texts: Vec<(MavSeverity, String)>,
     lockstep_misses: u32,
     /// (sim ms, mode) at every change.
     modes: Vec<(u64, u32)>,
@@ -212,6 +215,10 @@ impl Autopilot {
                 }
             }
             MavMessage::COLLISION(_) => self.record.collisions += 1,
+            MavMessage::STATUSTEXT(t) => self
+                .record
+                .status_texts
+                .push((t.severity, t.text.to_str().unwrap_or_default().to_owned())),
             other => panic!("unexpected message from the daemon: {other:?}"),
         }
     }

@@ -106,6 +106,9 @@ pub enum FaultKind {
     SolverFailure,
     /// The wall-time budget is exhausted.
     BudgetExpired,
+    /// The solve dies (its thread panics): the step has no plan at all, as
+    /// after a bug or an allocation failure in the solver.
+    Crash,
 }
 
 impl Default for MpcSettings {
@@ -832,6 +835,10 @@ impl Mpc {
                             out.interrupted = Some(Interruption::Budget);
                             break;
                         }
+                        // An injected fault that stands for a solver bug: the
+                        // daemon runs solves on a blocking task and must
+                        // survive its death.
+                        FaultKind::Crash => panic!("injected solver crash"),
                     }
                 }
                 result = match self.qp.solve(layout.cols(), remaining, s.clarabel_max_iter) {
