@@ -4,12 +4,14 @@
 //! Each tick at simulated time `t`:
 //! 1. traffic and the autopilot's mode timeouts and mission progress at `t`
 //!    (so a waypoint reached at `t` is announced before `t`'s position);
-//! 2. telemetry of `t`: traffic reports, then (1 Hz) HEARTBEAT and
-//!    MISSION_CURRENT, ATTITUDE, and GLOBAL_POSITION_INT last;
+//! 2. telemetry of `t`: traffic reports, then (1 Hz) HEARTBEAT,
+//!    MISSION_CURRENT and in GUIDED a `POSITION_TARGET_*`, ATTITUDE, and
+//!    GLOBAL_POSITION_INT last;
 //! 3. if `t = T + L` for a control boundary `T` the daemon is held to, wait
 //!    for its `CAS_TICK` (at most the grace);
-//! 4. take what has arrived, apply the setpoints and then the commands due
-//!    at `t`, answer them;
+//! 4. take what has arrived; the scripted ground station's commands due at
+//!    `t` are sent on the link and queued; apply the setpoints and then the
+//!    commands due at `t`, answer them;
 //! 5. fly to `t + TICK_MS`, then wait for the tick's wall deadline, still
 //!    receiving.
 //!
@@ -28,18 +30,19 @@ use std::time::Duration;
 use tokio::time::Instant;
 use tracing::{info, warn};
 
-use super::autopilot::{Autopilot, Command, Event, Setpoint};
+use super::autopilot::{AckTo, Autopilot, Command, Event, GuidedTarget, Setpoint};
+use super::ground_station::{GROUND_STATION, GroundStationCommand};
 use super::clock::{Lockstep, Pacer, SimClock, TICK_MS, take_due};
 use super::lossy::{Direction, LinkModel, LinkReport, POSITION_REPEAT_PERIOD};
 use super::mission::MissionServer;
 use super::modes::{self, FlightMode};
-use super::report::{RunFacts, Sample, SitlReport, StopReason, Tally};
+use super::report::{ModeChangeBy, RunFacts, Sample, SitlReport, StopReason, Tally};
 use super::traffic::{ReportEffects, Traffic, TrafficError};
 use super::wire::{self, Outbox, Sender};
 use super::{AUTOPILOT_COMPONENT_ID, AUTOPILOT_SYSTEM_ID, SitlError, SitlOptions};
 use crate::config::Autopilot as Flavour;
 use crate::geo::LocalFrame;
-use crate::link::dialect::{COMMAND_ACK_DATA, MISSION_ITEM_REACHED_DATA, MavResult};
+use crate::link::dialect::{COMMAND_ACK_DATA, MISSION_ITEM_REACHED_DATA, MavCmd, MavResult};
 use crate::link::{Identity, Link, LinkOptions, MavMessage, Received, SharedTlog};
 use crate::tlog::{TlogWriter, unix_time_us};
 
@@ -108,6 +111,10 @@ pub(super) struct Engine {
     last_position: Option<MavMessage>,
     position_repeats: u64,
     pacer: Pacer,
+    /// The ground station's script, in time order (ms), and how far it has run.
+    ground_station: Vec<(u64, GroundStationCommand)>,
+    ground_station_next: usize,
+    ground_station_sent: u64,
     tlog: Option<SharedTlog>,
     tlog_path: Option<std::path::PathBuf>,
     options: SitlOptions,
@@ -216,6 +223,9 @@ impl Engine {
             last_position: None,
             position_repeats: 0,
             pacer: Pacer::new(options.speedup),
+            ground_station: options.ground_station.schedule(),
+            ground_station_next: 0,
+            ground_station_sent: 0,
             tlog,
             tlog_path: options.tlog.clone(),
             duration_ms: timing.duration_ms,
@@ -318,6 +328,7 @@ impl Engine {
             if self.wait(Instant::now(), Until::Deadline, &mut stop).await == Woke::Shutdown {
                 break;
             }
+            self.ground_station_acts(t).await;
             self.apply_due(t).await;
             self.autopilot.integrate(t, TICK_MS as f64 / 1000.0);
             t += TICK_MS;
@@ -596,9 +607,9 @@ impl Engine {
                     self.send_ack(to.command, result, to.system, to.component)
                         .await;
                 }
-                Event::ModeChanged { mode } => {
+                Event::ModeChanged { mode, by } => {
                     self.tally
-                        .mode_changed(t, mode, modes::mode_name(self.flavour, mode));
+                        .mode_changed(t, mode, modes::mode_name(self.flavour, mode), by);
                 }
                 Event::ItemReached { seq } => {
                     info!(t_s = t as f64 / 1000.0, seq, "sitl: waypoint reached");
@@ -615,6 +626,72 @@ impl Engine {
                 }
             }
         }
+    }
+
+    /// Whether frames from the ground station's identity are our own echo.
+    pub fn has_ground_station(&self) -> bool {
+        !self.ground_station.is_empty()
+    }
+
+    /// The ground station's commands due at `t`: each sent on the link, as
+    /// a router forwards them, and queued to act at `t`.
+    async fn ground_station_acts(&mut self, t: u64) {
+        while let Some(&(at, command)) = self.ground_station.get(self.ground_station_next) {
+            if at > t {
+                break;
+            }
+            self.ground_station_next += 1;
+            let Some((message, cmd)) = self.ground_station_message(t, command) else {
+                warn!(?command, "sitl: ground-station command not expressible; skipped");
+                continue;
+            };
+            info!(t_s = t as f64 / 1000.0, ?command, "sitl: ground station");
+            self.ground_station_sent += 1;
+            self.out.send(GROUND_STATION, &message).await;
+            self.enqueue(t, PendingItem::Command(cmd));
+        }
+    }
+
+    /// What the ground station sends for `command`, and what it does to the
+    /// autopilot.
+    fn ground_station_message(
+        &self,
+        t: u64,
+        command: GroundStationCommand,
+    ) -> Option<(MavMessage, Command)> {
+        let own = self.own();
+        let by = ModeChangeBy::GroundStation;
+        let ack = |command| AckTo {
+            command,
+            system: GROUND_STATION.0,
+            component: GROUND_STATION.1,
+        };
+        Some(match command {
+            GroundStationCommand::SetMode(mode) => {
+                let custom = modes::custom_mode(self.flavour, mode)?;
+                (
+                    wire::set_mode_command(self.flavour == Flavour::Px4, custom, own),
+                    Command::SetMode {
+                        custom,
+                        ack: Some(ack(MavCmd::MAV_CMD_DO_SET_MODE)),
+                        by,
+                    },
+                )
+            }
+            GroundStationCommand::FlyTo(target) => (
+                wire::set_position_target_global(&self.frame, t, target, own)?,
+                Command::PositionTarget { target },
+            ),
+            GroundStationCommand::Reposition(target) => (
+                wire::reposition_command(&self.frame, target, own)?,
+                Command::Reposition {
+                    target,
+                    change_mode: true,
+                    ack: ack(MavCmd::MAV_CMD_DO_REPOSITION),
+                    by,
+                },
+            ),
+        })
     }
 
     pub async fn send_ack(
@@ -659,11 +736,25 @@ impl Engine {
     async fn telemetry(&mut self, t: u64) {
         let own = self.own();
         let mut batch = self.traffic.reports(t);
+        let s = self.autopilot.state();
         if t % 1000 == 0 {
             batch.push((own, self.own_heartbeat()));
             batch.push((own, self.mission_current()));
+            match self.autopilot.guided_target(t) {
+                Some(GuidedTarget::Position(p)) => {
+                    if let Some(m) = wire::position_target_global(&self.frame, t, p) {
+                        batch.push((own, m));
+                    }
+                }
+                Some(GuidedTarget::Velocity { speed, yaw_rate }) => {
+                    batch.push((
+                        own,
+                        wire::position_target_local(t, s.heading, speed, yaw_rate),
+                    ));
+                }
+                None => {}
+            }
         }
-        let s = self.autopilot.state();
         let (v, u) = (self.autopilot.speed(), self.autopilot.turn_rate());
         batch.push((own, wire::attitude(t, &s, v, u)));
         if let Some(m) = wire::global_position(&self.frame, t, &s, v) {
@@ -747,6 +838,12 @@ impl Engine {
             }),
             tlog: self.tlog_path,
             stopped_by,
+            final_mode: (
+                self.autopilot.mode(),
+                modes::mode_name(self.flavour, self.autopilot.mode()).to_owned(),
+            ),
+            longest_guided_without_setpoints_ms: self.autopilot.longest_guided_silence_ms(t),
+            ground_station_commands: self.ground_station_sent,
         };
         self.tally.into_report(t, facts)
     }
@@ -759,6 +856,7 @@ fn is_stamped(m: &MavMessage) -> bool {
     matches!(
         m,
         MavMessage::SET_POSITION_TARGET_LOCAL_NED(_)
+            | MavMessage::SET_POSITION_TARGET_GLOBAL_INT(_)
             | MavMessage::SET_MODE(_)
             | MavMessage::COMMAND_LONG(_)
             | MavMessage::COMMAND_INT(_)

@@ -7,6 +7,12 @@
 //! landing, parameter writes) are refused, logged and counted. Nothing
 //! panics on any input.
 //!
+//! Who sent a mode command is recorded with the change ([`ModeChangeBy`]).
+//! ArduPlane takes no velocity setpoints: they are counted as rejected. A
+//! position target (`SET_POSITION_TARGET_GLOBAL_INT` with a position) and
+//! `MAV_CMD_DO_REPOSITION` (as `COMMAND_INT`, whose coordinates are exact)
+//! are taken from anyone, as from the scripted ground station.
+//!
 //! Setpoints and commands are not applied here but queued for their
 //! simulated time (see [`super::engine`]); mission requests, home-position
 //! requests and refusals are answered at once, since nothing in the
@@ -27,10 +33,15 @@ use tracing::{debug, info, warn};
 use super::DAEMON_COMPONENT_ID;
 use super::autopilot::{AckTo, Command, Setpoint};
 use super::engine::{Engine, PendingItem, is_cas_tick};
+use super::ground_station::GROUND_STATION;
 use super::mission::{deg_e7, is_mission_protocol};
 use super::modes;
+use super::report::ModeChangeBy;
+use super::wire::REPOSITION_CHANGE_MODE;
+use crate::config::Autopilot as Flavour;
 use crate::link::dialect::{
-    HOME_POSITION_DATA, MavCmd, MavFrame, MavModeFlag, MavResult, PositionTargetTypemask,
+    COMMAND_INT_DATA, HOME_POSITION_DATA, MavCmd, MavFrame, MavModeFlag, MavResult,
+    PositionTargetTypemask, SET_POSITION_TARGET_GLOBAL_INT_DATA,
     SET_POSITION_TARGET_LOCAL_NED_DATA,
 };
 use crate::link::{MavMessage, Received};
@@ -65,6 +76,26 @@ fn usable_mask(mask: PositionTargetTypemask) -> bool {
         .intersects(M::POSITION_TARGET_TYPEMASK_VX_IGNORE | M::POSITION_TARGET_TYPEMASK_VY_IGNORE);
     let yaw_rate_used = !mask.contains(M::POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE);
     position_ignored && velocity_used && yaw_rate_used
+}
+
+/// A position target: the horizontal position used (whatever else is).
+fn position_used(mask: PositionTargetTypemask) -> bool {
+    use PositionTargetTypemask as M;
+    !mask.intersects(M::POSITION_TARGET_TYPEMASK_X_IGNORE | M::POSITION_TARGET_TYPEMASK_Y_IGNORE)
+}
+
+/// The frames a global position can be given in.
+fn is_global(frame: MavFrame) -> bool {
+    use MavFrame as F;
+    matches!(
+        frame,
+        F::MAV_FRAME_GLOBAL
+            | F::MAV_FRAME_GLOBAL_INT
+            | F::MAV_FRAME_GLOBAL_RELATIVE_ALT
+            | F::MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+            | F::MAV_FRAME_GLOBAL_TERRAIN_ALT
+            | F::MAV_FRAME_GLOBAL_TERRAIN_ALT_INT
+    )
 }
 
 impl Engine {
@@ -122,6 +153,11 @@ impl Engine {
             {
                 self.on_setpoint(m);
             }
+            MavMessage::SET_POSITION_TARGET_GLOBAL_INT(m)
+                if self.for_autopilot(m.target_system, m.target_component) =>
+            {
+                self.on_position_target(m);
+            }
             MavMessage::SET_MODE(m) if self.for_us(m.target_system) => {
                 if m.base_mode
                     .contains(MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
@@ -130,6 +166,7 @@ impl Engine {
                     let cmd = Command::SetMode {
                         custom: m.custom_mode,
                         ack: None,
+                        by: ModeChangeBy::of_sender(system, component),
                     };
                     self.enqueue(at, PendingItem::Command(cmd));
                 } else {
@@ -147,6 +184,12 @@ impl Engine {
                     m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7,
                 ];
                 self.on_command(m.command, params, system, component).await;
+            }
+            MavMessage::COMMAND_INT(m)
+                if self.for_autopilot(m.target_system, m.target_component)
+                    && m.command == MavCmd::MAV_CMD_DO_REPOSITION =>
+            {
+                self.on_reposition(m, system, component).await;
             }
             MavMessage::COMMAND_INT(m)
                 if self.for_autopilot(m.target_system, m.target_component) =>
@@ -188,6 +231,7 @@ impl Engine {
     fn is_our_own(&self, system: u8, component: u8) -> bool {
         let own = self.own();
         (system == own.0 && (component == own.1 || component == super::ADSB_COMPONENT_ID))
+            || (self.has_ground_station() && (system, component) == GROUND_STATION)
             || self
                 .traffic
                 .intruders
@@ -197,6 +241,16 @@ impl Engine {
 
     fn on_setpoint(&mut self, m: &SET_POSITION_TARGET_LOCAL_NED_DATA) {
         self.tally.setpoints_received += 1;
+        if self.flavour == Flavour::ArdupilotPlane {
+            self.tally.setpoints_rejected += 1;
+            if self.tally.setpoints_rejected == 1 {
+                warn!(
+                    "sitl: ArduPlane takes no velocity setpoints (use MAV_CMD_GUIDED_CHANGE_HEADING \
+                     / _SPEED); not flown (further ones counted quietly)"
+                );
+            }
+            return;
+        }
         let finite = m.vx.is_finite() && m.vy.is_finite() && m.yaw_rate.is_finite();
         if m.coordinate_frame != MavFrame::MAV_FRAME_LOCAL_NED
             || !usable_mask(m.type_mask)
@@ -248,6 +302,62 @@ impl Engine {
         self.enqueue(sp.effective_ms, PendingItem::Setpoint(sp));
     }
 
+    /// A position target, for a copter's "fly to here".
+    fn on_position_target(&mut self, m: &SET_POSITION_TARGET_GLOBAL_INT_DATA) {
+        if !(is_global(m.coordinate_frame) && position_used(m.type_mask)) {
+            debug!(
+                frame = ?m.coordinate_frame,
+                type_mask = format_args!("{:#06x}", m.type_mask.bits()),
+                "sitl: SET_POSITION_TARGET_GLOBAL_INT without a global position ignored"
+            );
+            return;
+        }
+        let Ok(target) = self
+            .frame
+            .to_local(f64::from(m.lat_int) / 1e7, f64::from(m.lon_int) / 1e7)
+        else {
+            debug!("sitl: position target off the Earth ignored");
+            return;
+        };
+        let at = self.stamp(Some(m.time_boot_ms)) + self.command_delay_ms();
+        self.enqueue(at, PendingItem::Command(Command::PositionTarget { target }));
+    }
+
+    /// `MAV_CMD_DO_REPOSITION` as `COMMAND_INT`.
+    async fn on_reposition(&mut self, m: &COMMAND_INT_DATA, system: u8, component: u8) {
+        let command = m.command;
+        let target = is_global(m.frame)
+            .then(|| {
+                self.frame
+                    .to_local(f64::from(m.x) / 1e7, f64::from(m.y) / 1e7)
+                    .ok()
+            })
+            .flatten();
+        let Some(target) = target else {
+            // What ArduPilot answers a location it cannot use.
+            self.send_ack(command, MavResult::MAV_RESULT_DENIED, system, component)
+                .await;
+            return;
+        };
+        let flags = if m.param2.is_finite() && m.param2 >= 0.0 {
+            m.param2 as u32
+        } else {
+            0
+        };
+        let at = self.stamp(None) + self.command_delay_ms();
+        let cmd = Command::Reposition {
+            target,
+            change_mode: flags & REPOSITION_CHANGE_MODE != 0,
+            ack: AckTo {
+                command,
+                system,
+                component,
+            },
+            by: ModeChangeBy::of_sender(system, component),
+        };
+        self.enqueue(at, PendingItem::Command(cmd));
+    }
+
     async fn on_command(&mut self, command: MavCmd, p: [f32; 7], system: u8, component: u8) {
         let ack = AckTo {
             command,
@@ -266,6 +376,7 @@ impl Engine {
                         let cmd = Command::SetMode {
                             custom,
                             ack: Some(ack),
+                            by: ModeChangeBy::of_sender(system, component),
                         };
                         self.enqueue(at, PendingItem::Command(cmd));
                     }
@@ -294,12 +405,27 @@ impl Engine {
                         .await;
                 }
             },
-            MavCmd::MAV_CMD_GUIDED_CHANGE_HEADING if p[1].is_finite() => {
-                let cmd = Command::ChangeHeading {
-                    heading: f64::from(p[1]).to_radians(),
-                    ack,
+            MavCmd::MAV_CMD_GUIDED_CHANGE_HEADING => {
+                // HEADING_TYPE_COURSE_OVER_GROUND 0 and _HEADING 1 set the
+                // heading, _DEFAULT 4 clears it; ArduPlane refuses other
+                // types and headings outside [0, 360).
+                let heading = match p[0] {
+                    t if t == 4.0 => Some(None),
+                    t if (t == 0.0 || t == 1.0) && (0.0..360.0).contains(&p[1]) => {
+                        Some(Some(f64::from(p[1]).to_radians()))
+                    }
+                    _ => None,
                 };
-                self.enqueue(at, PendingItem::Command(cmd));
+                match heading {
+                    Some(heading) => {
+                        let cmd = Command::ChangeHeading { heading, ack };
+                        self.enqueue(at, PendingItem::Command(cmd));
+                    }
+                    None => {
+                        self.send_ack(command, MavResult::MAV_RESULT_DENIED, system, component)
+                            .await;
+                    }
+                }
             }
             MavCmd::MAV_CMD_GUIDED_CHANGE_SPEED if p[1].is_finite() => {
                 let cmd = Command::ChangeSpeed {

@@ -15,8 +15,9 @@
 //! as component 156, route intruders as systems 101 up); module by module:
 //! `autopilot` (the own aircraft), `guidance` (its path
 //! following), [`modes`] (mode numbers per flavour), `mission` (the mission
-//! protocol server), `traffic`, `clock` (simulated time, pacing, lockstep),
-//! `wire` (speaking as several components on one link), [`report`].
+//! protocol server), `traffic`, [`ground_station`] (a scripted pilot),
+//! `clock` (simulated time, pacing, lockstep), `wire` (speaking as several
+//! components on one link), [`report`].
 //!
 //! Units and frames: inside, SI units in the encounter's local NED frame
 //! around its `origin`; on the wire, WGS-84 through [`crate::geo::LocalFrame`]
@@ -33,14 +34,34 @@
 //! first and `GLOBAL_POSITION_INT` last, so a daemon triggered by that
 //! position already holds everything else of the instant.
 //!
+//! Where the daemon's safety depends on it, the autopilot does what the real
+//! ones do (see `autopilot` for the sources):
+//! - ArduCopter GUIDED holds the last velocity for `GUID_TIMEOUT` (3 s,
+//!   [`GUID_TIMEOUT_MS`]) after the last setpoint, then brakes and hovers,
+//!   still in GUIDED: it never goes back to AUTO by itself.
+//! - PX4 enters OFFBOARD only with 2 setpoints within the last second (a
+//!   refused switch is acknowledged `TEMPORARILY_REJECTED`, as PX4 does) and
+//!   `COM_OF_LOSS_T` (1 s, [`COM_OF_LOSS_T_MS`]) after the last one takes
+//!   `COM_OBL_RC_ACT`, by default Position mode ([`COM_OBL_RC_ACT_DEFAULT`]),
+//!   in which a multicopter without sticks holds position;
+//!   [`SitlOptions::px4_offboard_loss_mode`] chooses another.
+//! - ArduPlane GUIDED loiters about the guided point (where it entered, or a
+//!   reposition's) and flies a `MAV_CMD_GUIDED_CHANGE_HEADING` heading until
+//!   the mode changes, with no timeout; it takes no velocity setpoints (they
+//!   are counted as rejected).
+//! - A ground station ([`SitlOptions::ground_station`], [`GroundStation`])
+//!   can change the mode and send its own guided target at scheduled
+//!   instants, as system 255 / component 190; a router's forwarding is
+//!   modelled: the daemon gets a copy of each of its messages. The latest
+//!   command wins, from whoever it comes.
+//!
 //! Differences from real autopilots (beyond the kinematic model):
-//! - GUIDED on ArduPilot flavours reverts to AUTO 3 s after the last setpoint
-//!   (ArduCopter would hover in GUIDED; ArduPlane would not take velocity
-//!   setpoints at all). Holds are circles: a unicycle cannot hover.
-//! - PX4's OFFBOARD rules are modelled simply: 2 setpoints within the last
-//!   second to enter, `COM_OF_LOSS_T` = 1 s to leave, to AUTO MISSION unless
-//!   [`SitlOptions::px4_offboard_loss_mode`] says otherwise. A refused switch
-//!   is acknowledged `TEMPORARILY_REJECTED`, as PX4 does.
+//! - A multicopter's hold is a stop and a hover (it brakes at `WPNAV_ACCEL` /
+//!   `MPC_ACC_HOR`); a plane's holds are circles. RTL and the end of the
+//!   mission circle for every flavour (a real copter would land or hover).
+//! - GUIDED streams `POSITION_TARGET_GLOBAL_INT` (a position target) or
+//!   `POSITION_TARGET_LOCAL_NED` (a velocity) at 1 Hz on a multicopter;
+//!   their type masks are the simulator's, not each firmware's.
 //! - A legacy `MISSION_REQUEST` is answered with `MISSION_ITEM_INT` (the
 //!   contract, and MAVLink's current rule), where older autopilots send
 //!   `MISSION_ITEM`.
@@ -50,9 +71,15 @@
 //! - No `SYS_STATUS`, battery, GPS, EKF or RC messages; no stream-rate
 //!   requests honoured (the rates are fixed).
 //!
-//! - Also answered: `HOME_POSITION` requests (home is the start), and for
-//!   ArduPlane in GUIDED `MAV_CMD_GUIDED_CHANGE_HEADING` / `_SPEED`.
-//!   Anything else is acknowledged `UNSUPPORTED` and counted.
+//! - Also answered: `HOME_POSITION` requests (home is the start), for
+//!   ArduPlane in GUIDED `MAV_CMD_GUIDED_CHANGE_HEADING` / `_SPEED`, and
+//!   `MAV_CMD_DO_REPOSITION` (as `COMMAND_INT`). Anything else is
+//!   acknowledged `UNSUPPORTED` and counted.
+//!
+//! The report records who made each mode change ([`ModeChangeBy`]), the
+//! mode the run ended in ([`SitlReport::final_mode`]) and the longest time
+//! in GUIDED / OFFBOARD without a setpoint
+//! ([`SitlReport::longest_guided_without_setpoints_ms`]).
 //!
 //! Wiring: the daemon usually listens (`udpin:`) and the simulator sends
 //! (`udpout:`); the other way round works too ([`Sitl::local_addr`] tells the
@@ -111,6 +138,7 @@ mod autopilot;
 mod clock;
 mod engine;
 pub mod faults;
+pub mod ground_station;
 mod guidance;
 mod inbox;
 pub mod lossy;
@@ -128,13 +156,19 @@ use std::time::Duration;
 use thiserror::Error;
 
 pub use self::autopilot::{
-    GUIDED_TIMEOUT_MS, PX4_OFFBOARD_LOSS_MS, PX4_OFFBOARD_MIN_SETPOINTS, RESPONSE_TIME_CONSTANT_S,
+    ARDUCOPTER_WPNAV_ACCEL_MPS2, COM_OBL_RC_ACT_DEFAULT, COM_OF_LOSS_T_MS, GUID_TIMEOUT_MS,
+    PX4_MPC_ACC_HOR_MPS2, PX4_OFFBOARD_MIN_SETPOINTS, RESPONSE_TIME_CONSTANT_S, com_obl_rc_act,
 };
 pub use self::clock::TICK_MS;
 pub use self::faults::{TrafficBehaviour, TrafficFault, TrafficGenerator};
+pub use self::ground_station::{
+    GROUND_STATION, GroundStation, GroundStationAction, GroundStationCommand,
+};
 pub use self::lossy::{LinkFaults, LinkReport};
 pub use self::modes::FlightMode;
-pub use self::report::{Engagement, IntruderReport, ModeChange, Sample, SitlReport, StopReason};
+pub use self::report::{
+    Engagement, IntruderReport, ModeChange, ModeChangeBy, Sample, SitlReport, StopReason,
+};
 pub use self::traffic::{ADSB_COMPONENT_ID, REPORT_PERIOD_MS};
 
 use crate::config::Autopilot;
@@ -190,8 +224,13 @@ pub struct SitlOptions {
     pub adsb_noise_m: f64,
     /// Delay of ADS-B reports (simulated time), rounded to a tick.
     pub adsb_latency: Duration,
-    /// Where PX4 goes when OFFBOARD setpoints stop.
+    /// Where PX4 goes `COM_OF_LOSS_T` after OFFBOARD setpoints stop: its
+    /// `COM_OBL_RC_ACT` ([`COM_OBL_RC_ACT_DEFAULT`], Position mode, unless
+    /// chosen otherwise; [`com_obl_rc_act`] maps the parameter's values).
     pub px4_offboard_loss_mode: FlightMode,
+    /// A pilot at a ground station changing modes and sending guided
+    /// targets at scheduled instants ([`GroundStation`]); empty: none.
+    pub ground_station: GroundStation,
     /// Datagram loss, duplication, reordering and latency on the link, both
     /// directions ([`lossy`]). With [`SitlOptions::wait_for_daemon`] they
     /// start once the daemon's first control step is done, else at once.
@@ -211,7 +250,8 @@ pub struct SitlOptions {
 impl SitlOptions {
     /// `encounter` on `connect_url` as ArduCopter, in real time, seed 1, with
     /// the contract's latency and grace, clean ADS-B, a clean link, the
-    /// traffic as declared, and no tlog.
+    /// traffic as declared, PX4's default offboard-loss action, no ground
+    /// station, and no tlog.
     pub fn new(encounter: Encounter, connect_url: impl Into<String>) -> Self {
         Self {
             encounter,
@@ -228,7 +268,8 @@ impl SitlOptions {
             adsb_loss: 0.0,
             adsb_noise_m: 0.0,
             adsb_latency: Duration::ZERO,
-            px4_offboard_loss_mode: FlightMode::Auto,
+            px4_offboard_loss_mode: COM_OBL_RC_ACT_DEFAULT,
+            ground_station: GroundStation::new(),
             link: LinkFaults::CLEAN,
             traffic_faults: Vec::new(),
             traffic_generator: None,
@@ -252,7 +293,7 @@ pub(crate) struct Timing {
 impl SitlOptions {
     /// Checks every option and the encounter; the timing in whole ticks.
     pub(crate) fn check(&self) -> Result<Timing, SitlError> {
-        let bad = |name, reason: String| SitlError::Option { name, reason };
+        let bad = |name: &'static str, reason: String| SitlError::Option { name, reason };
         self.encounter.validate()?;
         let config = self
             .encounter
@@ -297,6 +338,14 @@ impl SitlOptions {
         }
         if let Some(g) = &self.traffic_generator {
             g.check().map_err(|(name, reason)| bad(name, reason))?;
+        }
+        self.ground_station
+            .check(self.autopilot)
+            .map_err(|(name, reason)| bad(name, reason))?;
+        if self.autopilot == Autopilot::Px4
+            && modes::custom_mode(Autopilot::Px4, self.px4_offboard_loss_mode).is_none()
+        {
+            return Err(bad("px4_offboard_loss_mode", "not a PX4 mode".into()));
         }
         if self.lockstep_grace.is_zero() {
             return Err(bad("lockstep_grace", "must be positive".into()));

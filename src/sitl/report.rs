@@ -46,8 +46,20 @@ pub struct SitlReport {
     pub guided_s: f64,
     /// Each stretch of GUIDED / OFFBOARD.
     pub engagements: Vec<Engagement>,
-    /// Every mode change, in order.
+    /// Every mode change, in order, with who made it.
     pub mode_changes: Vec<ModeChange>,
+    /// The mode the autopilot was in when the run ended.
+    pub final_mode: FlightMode,
+    /// The flavour's name of [`SitlReport::final_mode`] (`GUIDED`, `OFFBOARD`, ...).
+    pub final_mode_name: String,
+    /// The longest stretch of GUIDED / OFFBOARD without a guided command
+    /// arriving (a setpoint or keep-alive, an ArduPlane heading or speed
+    /// command, a position target or reposition), from anyone, ms; from
+    /// entry to the first command, between commands, and from the last one
+    /// to the exit or the end of the run. 0 when never guided.
+    pub longest_guided_without_setpoints_ms: u64,
+    /// Commands the scripted ground station sent ([`super::GroundStation`]).
+    pub ground_station_commands: u64,
     /// `SET_POSITION_TARGET_LOCAL_NED` messages addressed to the autopilot.
     pub setpoints_received: u64,
     /// Of those, the ones not flown (wrong frame or type mask, non-finite values).
@@ -131,6 +143,39 @@ pub struct ModeChange {
     pub t_s: f64,
     /// The flavour's name of the new mode (`GUIDED`, `OFFBOARD`, `AUTO`, ...).
     pub mode: String,
+    /// The new mode, whatever the flavour calls it.
+    pub flight_mode: FlightMode,
+    /// Who changed it.
+    pub by: ModeChangeBy,
+}
+
+/// Who made a mode change.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ModeChangeBy {
+    /// A command from the daemon's component ([`super::DAEMON_COMPONENT_ID`]).
+    Daemon,
+    /// A command from the ground station, system 255 / component 190
+    /// (the scripted one, [`super::GroundStation`], or any other speaking as it).
+    GroundStation,
+    /// The autopilot itself: PX4's offboard-loss failsafe (`COM_OBL_RC_ACT`
+    /// after `COM_OF_LOSS_T`).
+    Failsafe,
+    /// A command from any other sender.
+    Other,
+}
+
+impl ModeChangeBy {
+    /// Who a command from `system` / `component` comes from.
+    pub fn of_sender(system: u8, component: u8) -> Self {
+        if component == super::DAEMON_COMPONENT_ID {
+            ModeChangeBy::Daemon
+        } else if (system, component) == super::ground_station::GROUND_STATION {
+            ModeChangeBy::GroundStation
+        } else {
+            ModeChangeBy::Other
+        }
+    }
 }
 
 /// Separation from one intruder.
@@ -216,9 +261,23 @@ impl SitlReport {
         );
         let _ = writeln!(
             s,
-            "guided control      {:.1} s in {} engagement(s)",
+            "guided control      {:.1} s in {} engagement(s), at most {:.1} s without a setpoint",
             self.guided_s,
-            self.engagements.len()
+            self.engagements.len(),
+            self.longest_guided_without_setpoints_ms as f64 / 1000.0
+        );
+        let _ = writeln!(
+            s,
+            "final mode          {}{}",
+            self.final_mode_name,
+            if self.ground_station_commands > 0 {
+                format!(
+                    " ({} ground-station command(s))",
+                    self.ground_station_commands
+                )
+            } else {
+                String::new()
+            }
         );
         if self.losses_of_separation > 0 {
             let _ = writeln!(
@@ -290,6 +349,9 @@ pub(crate) struct RunFacts {
     pub link: Option<LinkReport>,
     pub tlog: Option<PathBuf>,
     pub stopped_by: StopReason,
+    pub final_mode: (FlightMode, String),
+    pub longest_guided_without_setpoints_ms: u64,
+    pub ground_station_commands: u64,
 }
 
 /// The counters and records a run accumulates into its report. Times in
@@ -330,8 +392,8 @@ impl Tally {
         }
     }
 
-    /// The mode became `mode` (named `name`) at `t`.
-    pub fn mode_changed(&mut self, t: u64, mode: FlightMode, name: &str) {
+    /// The mode became `mode` (named `name`) at `t`, changed `by`.
+    pub fn mode_changed(&mut self, t: u64, mode: FlightMode, name: &str, by: ModeChangeBy) {
         if mode == FlightMode::Guided {
             self.guided_since.get_or_insert(t);
         } else if let Some(start) = self.guided_since.take() {
@@ -340,6 +402,8 @@ impl Tally {
         self.mode_changes.push(ModeChange {
             t_s: seconds(t),
             mode: name.to_owned(),
+            flight_mode: mode,
+            by,
         });
     }
 
@@ -429,6 +493,10 @@ impl Tally {
                 })
                 .collect(),
             mode_changes: self.mode_changes,
+            final_mode: facts.final_mode.0,
+            final_mode_name: facts.final_mode.1,
+            longest_guided_without_setpoints_ms: facts.longest_guided_without_setpoints_ms,
+            ground_station_commands: facts.ground_station_commands,
             setpoints_received: self.setpoints_received,
             setpoints_rejected: self.setpoints_rejected,
             setpoints_out_of_limits: self.setpoints_out_of_limits,

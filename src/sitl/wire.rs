@@ -28,9 +28,12 @@ use tracing::{debug, warn};
 
 use crate::geo::LocalFrame;
 use crate::link::dialect::{
-    ATTITUDE_DATA, GLOBAL_POSITION_INT_DATA, HEARTBEAT_DATA, MISSION_CURRENT_DATA, MavAutopilot,
-    MavModeFlag, MavState, MavType, MissionState,
+    ATTITUDE_DATA, COMMAND_INT_DATA, COMMAND_LONG_DATA, GLOBAL_POSITION_INT_DATA, HEARTBEAT_DATA,
+    MISSION_CURRENT_DATA, MavAutopilot, MavCmd, MavFrame, MavModeFlag, MavState, MavType,
+    MissionState, POSITION_TARGET_GLOBAL_INT_DATA, POSITION_TARGET_LOCAL_NED_DATA,
+    PositionTargetTypemask, SET_POSITION_TARGET_GLOBAL_INT_DATA,
 };
+use crate::model::Point;
 use crate::link::{Link, LinkError, MavHeader, MavMessage, Signing};
 use crate::model::{State, wrap_angle, wrap_heading};
 
@@ -289,6 +292,118 @@ pub(crate) fn mission_current(
         rally_points_id: 0,
     })
 }
+
+/// `POSITION_TARGET_*` type mask of a position target: position used,
+/// velocity, acceleration, yaw and yaw rate ignored.
+pub(crate) const POSITION_ONLY_MASK: u16 = 0x0DF8;
+/// `POSITION_TARGET_*` type mask of velocity and yaw rate (the contract's).
+pub(crate) const VELOCITY_YAW_RATE_MASK: u16 = 0x05C7;
+
+/// `POSITION_TARGET_GLOBAL_INT` of a position target at the origin's
+/// altitude (relative altitude 0).
+pub(crate) fn position_target_global(
+    frame: &LocalFrame,
+    time_boot_ms: u64,
+    target: Point,
+) -> Option<MavMessage> {
+    let g = frame.from_local(target).ok()?;
+    Some(MavMessage::POSITION_TARGET_GLOBAL_INT(
+        POSITION_TARGET_GLOBAL_INT_DATA {
+            time_boot_ms: time_boot_ms as u32,
+            lat_int: deg_e7(g.lat_deg),
+            lon_int: deg_e7(g.lon_deg),
+            type_mask: PositionTargetTypemask::from_bits_truncate(POSITION_ONLY_MASK),
+            coordinate_frame: MavFrame::MAV_FRAME_GLOBAL_RELATIVE_ALT,
+            ..POSITION_TARGET_GLOBAL_INT_DATA::default()
+        },
+    ))
+}
+
+/// `POSITION_TARGET_LOCAL_NED` of a velocity `speed` along `heading` and a
+/// yaw rate.
+pub(crate) fn position_target_local(
+    time_boot_ms: u64,
+    heading: f64,
+    speed: f64,
+    yaw_rate: f64,
+) -> MavMessage {
+    MavMessage::POSITION_TARGET_LOCAL_NED(POSITION_TARGET_LOCAL_NED_DATA {
+        time_boot_ms: time_boot_ms as u32,
+        vx: (speed * heading.cos()) as f32,
+        vy: (speed * heading.sin()) as f32,
+        yaw_rate: yaw_rate as f32,
+        type_mask: PositionTargetTypemask::from_bits_truncate(VELOCITY_YAW_RATE_MASK),
+        coordinate_frame: MavFrame::MAV_FRAME_LOCAL_NED,
+        ..POSITION_TARGET_LOCAL_NED_DATA::default()
+    })
+}
+
+/// A ground station's "fly to here": `SET_POSITION_TARGET_GLOBAL_INT`,
+/// position only, at the origin's altitude, to `target` (system, component).
+pub(crate) fn set_position_target_global(
+    frame: &LocalFrame,
+    time_boot_ms: u64,
+    to: Point,
+    target: Sender,
+) -> Option<MavMessage> {
+    let g = frame.from_local(to).ok()?;
+    Some(MavMessage::SET_POSITION_TARGET_GLOBAL_INT(
+        SET_POSITION_TARGET_GLOBAL_INT_DATA {
+            time_boot_ms: time_boot_ms as u32,
+            lat_int: deg_e7(g.lat_deg),
+            lon_int: deg_e7(g.lon_deg),
+            type_mask: PositionTargetTypemask::from_bits_truncate(POSITION_ONLY_MASK),
+            target_system: target.0,
+            target_component: target.1,
+            coordinate_frame: MavFrame::MAV_FRAME_GLOBAL_RELATIVE_ALT,
+            ..SET_POSITION_TARGET_GLOBAL_INT_DATA::default()
+        },
+    ))
+}
+
+/// `COMMAND_LONG` `MAV_CMD_DO_SET_MODE` of `custom_mode` as the flavour
+/// takes it (PX4: main and sub mode in param2 and param3).
+pub(crate) fn set_mode_command(px4: bool, custom_mode: u32, target: Sender) -> MavMessage {
+    let (p2, p3) = if px4 {
+        (((custom_mode >> 16) & 0xFF) as f32, (custom_mode >> 24) as f32)
+    } else {
+        (custom_mode as f32, 0.0)
+    };
+    MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+        command: MavCmd::MAV_CMD_DO_SET_MODE,
+        param1: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.bits() as f32,
+        param2: p2,
+        param3: p3,
+        target_system: target.0,
+        target_component: target.1,
+        ..COMMAND_LONG_DATA::default()
+    })
+}
+
+/// `COMMAND_INT` `MAV_CMD_DO_REPOSITION` to `to` with
+/// `MAV_DO_REPOSITION_FLAGS_CHANGE_MODE`, default speed and radius, yaw
+/// unchanged, at the origin's altitude.
+pub(crate) fn reposition_command(frame: &LocalFrame, to: Point, target: Sender) -> Option<MavMessage> {
+    let g = frame.from_local(to).ok()?;
+    Some(MavMessage::COMMAND_INT(COMMAND_INT_DATA {
+        command: MavCmd::MAV_CMD_DO_REPOSITION,
+        param1: -1.0,
+        param2: REPOSITION_CHANGE_MODE as f32,
+        param3: 0.0,
+        param4: f32::NAN,
+        x: deg_e7(g.lat_deg),
+        y: deg_e7(g.lon_deg),
+        z: 0.0,
+        frame: MavFrame::MAV_FRAME_GLOBAL_RELATIVE_ALT,
+        target_system: target.0,
+        target_component: target.1,
+        current: 0,
+        autocontinue: 0,
+    }))
+}
+
+/// `MAV_DO_REPOSITION_FLAGS_CHANGE_MODE`.
+pub(crate) const REPOSITION_CHANGE_MODE: u32 = 1;
 
 #[cfg(test)]
 mod tests {
