@@ -26,7 +26,8 @@ use intentcas::link::{Identity, Link, MavMessage, Received};
 use intentcas::model::{Point, State, bearing, wrap_angle, wrap_heading};
 use intentcas::sim::{SimOptions, Simulation};
 use intentcas::sitl::{
-    self, FlightMode, Sitl, SitlError, SitlOptions, SitlReport, StopReason, modes,
+    self, FlightMode, GroundStation, ModeChangeBy, Sitl, SitlError, SitlOptions, SitlReport,
+    StopReason, modes,
 };
 use intentcas::tlog::TlogReader;
 use mavlink::Message as _;
@@ -176,6 +177,10 @@ struct DaemonLog {
     utm: Vec<(u64, u8, UTM_GLOBAL_POSITION_DATA)>,
     acks: Vec<(u64, COMMAND_ACK_DATA)>,
     modes: Vec<(u64, u32)>,
+    /// Frames from the ground station (255/190), forwarded to the daemon.
+    ground_station: Vec<(u64, MavMessage)>,
+    /// `POSITION_TARGET_GLOBAL_INT` from the autopilot: (instant, local point).
+    position_targets: Vec<(u64, Point)>,
 }
 
 /// Speaks the daemon's side of the lockstep until `stop`.
@@ -254,6 +259,15 @@ async fn fake_daemon(
             MavMessage::COMMAND_ACK(a) => log.acks.push((last_gpi.unwrap_or(0), a.clone())),
             MavMessage::HEARTBEAT(h) if from_autopilot(&r) => {
                 log.modes.push((instant, h.custom_mode))
+            }
+            MavMessage::POSITION_TARGET_GLOBAL_INT(p) if from_autopilot(&r) => {
+                let at = frame
+                    .to_local(f64::from(p.lat_int) / 1e7, f64::from(p.lon_int) / 1e7)
+                    .unwrap();
+                log.position_targets.push((instant, at));
+            }
+            m if (r.header.system_id, r.header.component_id) == (255, 190) => {
+                log.ground_station.push((instant, m.clone()))
             }
             _ => {}
         }
@@ -513,6 +527,14 @@ async fn mode_commands_are_acknowledged_and_bad_input_is_survived() {
         .map(|m| m.mode.as_str())
         .collect();
     assert_eq!(modes, ["LOITER", "AUTO"]);
+    // Both from 255/190, a ground station's identity.
+    assert!(
+        report
+            .mode_changes
+            .iter()
+            .all(|m| m.by == ModeChangeBy::GroundStation)
+    );
+    assert_eq!(report.final_mode, FlightMode::Auto);
     assert_eq!(report.refused_commands, 1);
     assert_eq!(
         (report.setpoints_received, report.setpoints_rejected),
@@ -521,7 +543,7 @@ async fn mode_commands_are_acknowledged_and_bad_input_is_survived() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn guided_follows_setpoints_and_reverts_to_auto_after_3_s() {
+async fn arducopter_guided_follows_setpoints_then_hovers_after_guid_timeout_and_stays_guided() {
     let script: Script = Box::new(|t| {
         let mut out = Vec::new();
         if t == 5_000 {
@@ -535,7 +557,7 @@ async fn guided_follows_setpoints_and_reverts_to_auto_after_3_s() {
     let options = SitlOptions {
         mission_tail: None,
         encounter: Encounter {
-            duration_s: 25.0,
+            duration_s: 30.0,
             ..test_encounter()
         },
         ..max_speed(test_encounter())
@@ -543,20 +565,24 @@ async fn guided_follows_setpoints_and_reverts_to_auto_after_3_s() {
     let (report, log) = run_with_daemon(options, script, true, u64::MAX).await;
     assert!(report.daemon_seen);
     assert_eq!(report.lockstep_misses, 0);
-    // Boundaries 0..=24 s; the run ends with the telemetry of 25 s.
-    assert_eq!(report.cas_ticks, 25);
-    let changes: Vec<(f64, &str)> = report
+    // Boundaries 0..=29 s; the run ends with the telemetry of 30 s.
+    assert_eq!(report.cas_ticks, 30);
+    let changes: Vec<(f64, &str, ModeChangeBy)> = report
         .mode_changes
         .iter()
-        .map(|m| (m.t_s, m.mode.as_str()))
+        .map(|m| (m.t_s, m.mode.as_str(), m.by))
         .collect();
     // Commands stamped T act at T + 100 ms. The script's last setpoint is
     // stamped 15.0 s, but the daemon repeats it at every position until the
     // next step (as a real one streams at 10 Hz): the last one, stamped 15.9 s,
-    // acts at 16.0 s, and GUIDED gives up 3 s later, at the next tick.
-    assert_eq!(changes, [(5.1, "GUIDED"), (19.1, "AUTO")]);
-    assert!((report.guided_s - 14.0).abs() < 1e-9, "{}", report.guided_s);
+    // acts at 16.0 s. ArduCopter never leaves GUIDED by itself.
+    assert_eq!(changes, [(5.1, "GUIDED", ModeChangeBy::Daemon)]);
+    assert_eq!(report.final_mode, FlightMode::Guided);
+    assert_eq!(report.final_mode_name, "GUIDED");
+    assert!((report.guided_s - 24.9).abs() < 1e-9, "{}", report.guided_s);
     assert_eq!(report.engagements.len(), 1);
+    // From the last setpoint at 16.0 s to the end at 30 s.
+    assert_eq!(report.longest_guided_without_setpoints_ms, 14_000);
     assert_eq!(
         log.acks
             .iter()
@@ -580,7 +606,7 @@ async fn guided_follows_setpoints_and_reverts_to_auto_after_3_s() {
     let speed = (at(13_000) - at(12_000)).norm();
     assert!((speed - 7.0).abs() < 0.05, "speed {speed}");
     // Setpoints stale (one control period after the last): course and speed
-    // held, the turn rate dies away, until the revert to AUTO.
+    // held, the turn rate dies away, until GUID_TIMEOUT.
     let held = wrap_angle(course(18_000) - course(17_800)).abs();
     assert!(held < 0.01, "course change while holding {held}");
     let sample = |t: f64| {
@@ -598,11 +624,29 @@ async fn guided_follows_setpoints_and_reverts_to_auto_after_3_s() {
     );
     assert!(sample(19.0).turn_rate.abs() < 2e-3);
     assert!((sample(19.0).speed - 7.0).abs() < 1e-3, "speed held");
-    assert_eq!(sample(19.1).mode, FlightMode::Auto);
+    // 3 s after 16.0 s it brakes at WPNAV_ACCEL (2.5 m/s²) and hovers where
+    // it stopped, 10 m on, in GUIDED, and stays there.
+    // (braking from the tick at 19.1 s: 9 ticks of 0.25 m/s by 20.0 s).
+    assert!(
+        (sample(20.0).speed - 4.75).abs() < 1e-6,
+        "braking {}",
+        sample(20.0).speed
+    );
+    let stopped = sample(22.0);
+    assert_eq!(stopped.speed, 0.0);
+    assert_eq!(stopped.mode, FlightMode::Guided);
+    let braked = (stopped.own.position() - sample(19.0).own.position()).norm();
+    assert!((9.0..11.5).contains(&braked), "{braked} m");
+    let last = report.trajectory.last().unwrap();
+    assert!((last.own.position() - stopped.own.position()).norm() < 1e-9);
+    assert_eq!(last.mode, FlightMode::Guided);
+    // The position on the wire says so too.
+    assert!((at(29_000) - at(23_000)).norm() < 0.05);
+    // GUIDED on a velocity: POSITION_TARGET_LOCAL_NED, not GLOBAL_INT.
+    assert!(log.position_targets.is_empty());
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn px4_refuses_offboard_without_setpoints_and_fails_safe_when_they_stop() {
+async fn px4_loss_run(loss: Option<FlightMode>) -> (SitlReport, DaemonLog) {
     let script: Script = Box::new(|t| {
         let mut out = Vec::new();
         if (5_000..=10_000).contains(&t) {
@@ -613,16 +657,24 @@ async fn px4_refuses_offboard_without_setpoints_and_fails_safe_when_they_stop() 
         }
         out
     });
-    let options = SitlOptions {
+    let mut options = SitlOptions {
         autopilot: Autopilot::Px4,
         mission_tail: None,
         encounter: Encounter {
-            duration_s: 14.0,
+            duration_s: 20.0,
             ..test_encounter()
         },
         ..max_speed(test_encounter())
     };
-    let (report, log) = run_with_daemon(options, script, false, u64::MAX).await;
+    if let Some(mode) = loss {
+        options.px4_offboard_loss_mode = mode;
+    }
+    run_with_daemon(options, script, false, u64::MAX).await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn px4_refuses_offboard_without_setpoints_and_takes_com_obl_rc_act_when_they_stop() {
+    let (report, log) = px4_loss_run(None).await;
     let results: Vec<MavResult> = log
         .acks
         .iter()
@@ -636,18 +688,222 @@ async fn px4_refuses_offboard_without_setpoints_and_fails_safe_when_they_stop() 
             MavResult::MAV_RESULT_ACCEPTED
         ]
     );
-    let changes: Vec<(f64, &str)> = report
+    let changes: Vec<(f64, &str, ModeChangeBy)> = report
         .mode_changes
         .iter()
-        .map(|m| (m.t_s, m.mode.as_str()))
+        .map(|m| (m.t_s, m.mode.as_str(), m.by))
         .collect();
-    // Last setpoint acts at 10.1 s; COM_OF_LOSS_T = 1 s later PX4 leaves.
-    assert_eq!(changes, [(6.1, "OFFBOARD"), (11.2, "MISSION")]);
+    // Last setpoint acts at 10.1 s; COM_OF_LOSS_T = 1 s later PX4 takes
+    // COM_OBL_RC_ACT's default, Position mode, by itself.
+    assert_eq!(
+        changes,
+        [
+            (6.1, "OFFBOARD", ModeChangeBy::Daemon),
+            (11.2, "POSCTL", ModeChangeBy::Failsafe)
+        ]
+    );
+    assert_eq!(report.final_mode, FlightMode::PositionHold);
+    assert_eq!(report.longest_guided_without_setpoints_ms, 1_100);
     let offboard = modes::custom_mode(Autopilot::Px4, FlightMode::Guided).unwrap();
     assert!(
         log.modes.iter().any(|(_, m)| *m == offboard),
         "OFFBOARD in a heartbeat"
     );
+    // And it holds position: braked at MPC_ACC_HOR (3 m/s²) from 8 m/s.
+    let last = report.trajectory.last().unwrap();
+    assert_eq!(last.speed, 0.0);
+    let lost = report.trajectory.iter().find(|s| s.t_s == 11.2).unwrap();
+    let d = (last.own.position() - lost.own.position()).norm();
+    assert!((9.0..13.0).contains(&d), "{d} m");
+
+    // The kinder choice stays available.
+    let (report, _) = px4_loss_run(Some(FlightMode::Auto)).await;
+    let changes: Vec<(f64, &str)> = report
+        .mode_changes
+        .iter()
+        .map(|m| (m.t_s, m.mode.as_str()))
+        .collect();
+    assert_eq!(changes, [(6.1, "OFFBOARD"), (11.2, "MISSION")]);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_ground_station_takes_over_and_the_daemon_is_told() {
+    // The daemon takes over at 5 s and streams until 12 s. At 10 s the pilot
+    // puts the aircraft back in AUTO; at 15 s repositions it ("go to
+    // location"); at 50 s sends it elsewhere ("fly to here").
+    let script: Script = Box::new(|t| {
+        let mut out = Vec::new();
+        if t == 5_000 {
+            out.push(set_mode(Autopilot::ArdupilotCopter, FlightMode::Guided));
+        }
+        if (5_000..=12_000).contains(&t) {
+            out.push(setpoint(t, 8.0, 0.0));
+        }
+        out
+    });
+    let (p1, p2) = (Point::new(250.0, 50.0), Point::new(250.0, 150.0));
+    let options = SitlOptions {
+        mission_tail: None,
+        encounter: Encounter {
+            duration_s: 80.0,
+            ..test_encounter()
+        },
+        ground_station: GroundStation::new()
+            .set_mode(10.0, FlightMode::Auto)
+            .reposition(15.0, p1)
+            .fly_to(50.0, p2),
+        ..max_speed(test_encounter())
+    };
+    let (report, log) = run_with_daemon(options, script, true, u64::MAX).await;
+    let changes: Vec<(f64, &str, ModeChangeBy)> = report
+        .mode_changes
+        .iter()
+        .map(|m| (m.t_s, m.mode.as_str(), m.by))
+        .collect();
+    // The daemon's setpoints after 10 s change nothing in AUTO.
+    assert_eq!(
+        changes,
+        [
+            (5.1, "GUIDED", ModeChangeBy::Daemon),
+            (10.0, "AUTO", ModeChangeBy::GroundStation),
+            (15.0, "GUIDED", ModeChangeBy::GroundStation),
+        ]
+    );
+    assert_eq!(report.ground_station_commands, 3);
+    assert_eq!(report.final_mode, FlightMode::Guided);
+    // Flew to the first point, then to the second, and holds there.
+    let at = |t: f64| report.trajectory.iter().find(|s| s.t_s == t).unwrap();
+    assert!(
+        (at(49.0).own.position() - p1).norm() <= 1.5,
+        "{:?}",
+        at(49.0)
+    );
+    let last = report.trajectory.last().unwrap();
+    assert!((last.own.position() - p2).norm() <= 1.5, "{:?}", last.own);
+    assert_eq!(last.speed, 0.0);
+    // Silent in GUIDED from the fly-to at 50 s to the end at 80 s (the
+    // reposition at 15 s and the fly-to are guided commands).
+    assert_eq!(report.longest_guided_without_setpoints_ms, 35_000);
+
+    // The daemon got every command the ground station sent, as a router
+    // forwards it, and the autopilot's answers to 255/190.
+    let sent: Vec<(u64, MavCmd)> = log
+        .ground_station
+        .iter()
+        .filter_map(|(t, m)| match m {
+            MavMessage::COMMAND_LONG(c) => Some((*t, c.command)),
+            MavMessage::COMMAND_INT(c) => Some((*t, c.command)),
+            MavMessage::SET_POSITION_TARGET_GLOBAL_INT(_) => {
+                Some((*t, MavCmd::MAV_CMD_NAV_WAYPOINT))
+            }
+            _ => None,
+        })
+        .collect();
+    assert_eq!(
+        sent,
+        [
+            (10_100, MavCmd::MAV_CMD_DO_SET_MODE),
+            (15_100, MavCmd::MAV_CMD_DO_REPOSITION),
+            (50_100, MavCmd::MAV_CMD_NAV_WAYPOINT),
+        ]
+    );
+    let Some(MavMessage::SET_POSITION_TARGET_GLOBAL_INT(target)) = log
+        .ground_station
+        .iter()
+        .map(|(_, m)| m)
+        .find(|m| matches!(m, MavMessage::SET_POSITION_TARGET_GLOBAL_INT(_)))
+    else {
+        panic!("no position target forwarded");
+    };
+    let frame = test_encounter().local_frame().unwrap();
+    let told = frame
+        .to_local(
+            f64::from(target.lat_int) / 1e7,
+            f64::from(target.lon_int) / 1e7,
+        )
+        .unwrap();
+    assert!((told - p2).norm() < 0.05, "{told:?}");
+    let to_gcs: Vec<(MavCmd, MavResult)> = log
+        .acks
+        .iter()
+        .filter(|(_, a)| (a.target_system, a.target_component) == (255, 190))
+        .map(|(_, a)| (a.command, a.result))
+        .collect();
+    assert_eq!(
+        to_gcs,
+        [
+            (MavCmd::MAV_CMD_DO_SET_MODE, MavResult::MAV_RESULT_ACCEPTED),
+            (
+                MavCmd::MAV_CMD_DO_REPOSITION,
+                MavResult::MAV_RESULT_ACCEPTED
+            ),
+        ]
+    );
+    // In GUIDED on a position target the autopilot streams it.
+    let last_target = log.position_targets.last().unwrap();
+    assert!(last_target.0 >= 51_000 && (last_target.1 - p2).norm() < 0.05);
+    assert!(
+        log.position_targets
+            .iter()
+            .any(|(t, p)| *t < 50_000 && (*p - p1).norm() < 0.05)
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn arduplane_guided_flies_its_last_heading_with_no_timeout() {
+    let heading = |deg: f32| {
+        MavMessage::COMMAND_INT(intentcas::link::dialect::COMMAND_INT_DATA {
+            command: MavCmd::MAV_CMD_GUIDED_CHANGE_HEADING,
+            param1: 0.0,
+            param2: deg,
+            param3: 1.0,
+            target_system: 1,
+            target_component: 1,
+            ..intentcas::link::dialect::COMMAND_INT_DATA::default()
+        })
+    };
+    let script: Script = Box::new(move |t| match t {
+        5_000 => vec![set_mode(Autopilot::ArdupilotPlane, FlightMode::Guided)],
+        // One heading, due east, and one velocity setpoint (not taken).
+        6_000 => vec![heading(90.0), setpoint(t, 8.0, 0.1)],
+        _ => Vec::new(),
+    });
+    let options = SitlOptions {
+        autopilot: Autopilot::ArdupilotPlane,
+        mission_tail: None,
+        encounter: Encounter {
+            duration_s: 60.0,
+            ..test_encounter()
+        },
+        ..max_speed(test_encounter())
+    };
+    let (report, log) = run_with_daemon(options, script, false, u64::MAX).await;
+    let changes: Vec<(f64, &str)> = report
+        .mode_changes
+        .iter()
+        .map(|m| (m.t_s, m.mode.as_str()))
+        .collect();
+    assert_eq!(changes, [(5.1, "GUIDED")]);
+    assert_eq!(report.final_mode, FlightMode::Guided);
+    assert_eq!(
+        (report.setpoints_received, report.setpoints_rejected),
+        (1, 1)
+    );
+    assert!(
+        log.acks
+            .iter()
+            .any(|(_, a)| a.command == MavCmd::MAV_CMD_GUIDED_CHANGE_HEADING
+                && a.result == MavResult::MAV_RESULT_ACCEPTED)
+    );
+    // Still due east 54 s after the only heading command.
+    let last = report.trajectory.last().unwrap();
+    let east = std::f64::consts::FRAC_PI_2;
+    assert!(
+        wrap_angle(last.own.heading - east).abs() < 0.01,
+        "{:?}",
+        last.own
+    );
+    assert_eq!(report.longest_guided_without_setpoints_ms, 53_900);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -960,6 +1216,11 @@ async fn bad_options_are_refused_before_anything_runs() {
             speedup: Some(f64::NAN),
             ..max_speed(test_encounter())
         },
+        // ArduCopter has no POSCTL.
+        SitlOptions {
+            ground_station: GroundStation::new().set_mode(3.0, FlightMode::PositionHold),
+            ..max_speed(test_encounter())
+        },
     ];
     for options in bad {
         assert!(matches!(
@@ -1093,6 +1354,10 @@ async fn the_report_is_the_contracts_json() {
         "guided_s",
         "engagements",
         "mode_changes",
+        "final_mode",
+        "final_mode_name",
+        "longest_guided_without_setpoints_ms",
+        "ground_station_commands",
         "setpoints_received",
         "collision_reports",
         "lockstep_misses",
@@ -1110,6 +1375,7 @@ async fn the_report_is_the_contracts_json() {
         assert!(intruder.get(key).is_some(), "per_intruder missing {key}");
     }
     assert!(json.get("trajectory").is_none());
+    assert_eq!(json["final_mode"], "auto");
     // Nothing avoided: the paper's nominal path loses separation (about 2 m).
     assert!(report.min_separation_m.unwrap() < report.rho_m);
 }

@@ -9,7 +9,15 @@
 //! intentcas-sitl --scenario paper-crossing --connect udpout:127.0.0.1:14550 --loss 0.3 --reorder 0.1
 //! intentcas-sitl --scenario config/scenarios/faults/pursuer.toml --connect udpout:127.0.0.1:14550 \
 //!     --pursue traffic-1@20+40
+//! intentcas-sitl --scenario paper-crossing --connect udpout:127.0.0.1:14550 \
+//!     --ground-station 40:mode=auto --ground-station 60:reposition=400,100
 //! ```
+//!
+//! `--ground-station T:ACTION` (repeatable) is a pilot at a ground station
+//! (system 255, component 190) acting at simulated second T: `mode=M`,
+//! `fly-to=X,Y` (a position target) or `reposition=X,Y` (local metres north,
+//! east), see [`intentcas::sitl::ground_station`]. `--px4-offboard-loss`
+//! is PX4's `COM_OBL_RC_ACT`, Position mode by default as on PX4.
 //!
 //! The lossy link (`--loss`, `--duplicate`, `--reorder`, `--link-latency-ms`)
 //! and the traffic faults (`--turn-rate-factor`, `--pursue`, `--divert`,
@@ -27,7 +35,8 @@ use intentcas::frontend::{self, LogColour};
 use intentcas::link::Signing;
 use intentcas::model::Point;
 use intentcas::sitl::{
-    self, FlightMode, LinkFaults, SitlOptions, TrafficBehaviour, TrafficFault, TrafficGenerator,
+    self, FlightMode, GroundStation, GroundStationAction, LinkFaults, SitlOptions,
+    TrafficBehaviour, TrafficFault, TrafficGenerator,
 };
 
 /// MAVLink simulator for intentcas: an autopilot for the own aircraft and
@@ -92,9 +101,15 @@ struct Args {
     /// Delay of ADS-B reports, ms of simulated time.
     #[arg(long, default_value_t = 0, value_name = "MS")]
     adsb_latency_ms: u64,
-    /// PX4: mode after OFFBOARD setpoints stop (mission, loiter, rtl or posctl).
-    #[arg(long, default_value = "mission", value_parser = parse_mode)]
+    /// PX4: COM_OBL_RC_ACT, the mode COM_OF_LOSS_T after OFFBOARD setpoints
+    /// stop: posctl (0, the default), hold (5), rtl (3), or mission (not a
+    /// PX4 choice: the kinder behaviour, for comparison).
+    #[arg(long, default_value = "posctl", value_parser = parse_mode)]
     px4_offboard_loss: FlightMode,
+    /// A ground station's command at simulated second T: T:mode=M,
+    /// T:fly-to=X,Y or T:reposition=X,Y (repeatable).
+    #[arg(long, value_name = "T:ACTION", value_parser = parse_ground_station, allow_hyphen_values = true)]
+    ground_station: Vec<GroundStationAction>,
     /// Sign with the 32-byte key in this file (64 hex digits).
     #[arg(long, value_name = "FILE")]
     signing_key_file: Option<PathBuf>,
@@ -152,14 +167,27 @@ fn parse_speedup(s: &str) -> Result<Speedup, String> {
     intentcas::frontend::parse_speedup(s).map(Speedup)
 }
 
+/// `--px4-offboard-loss`: a mode name or a `COM_OBL_RC_ACT` value the
+/// simulator has.
 fn parse_mode(s: &str) -> Result<FlightMode, String> {
+    if let Ok(value) = s.parse::<i32>() {
+        return sitl::com_obl_rc_act(value).ok_or_else(|| {
+            format!("COM_OBL_RC_ACT {value} is not simulated (0 posctl, 3 rtl, 5 hold)")
+        });
+    }
     match s {
         "mission" | "auto" => Ok(FlightMode::Auto),
-        "loiter" => Ok(FlightMode::Loiter),
+        "loiter" | "hold" => Ok(FlightMode::Loiter),
         "rtl" => Ok(FlightMode::Rtl),
         "posctl" => Ok(FlightMode::PositionHold),
-        _ => Err(format!("'{s}' is not one of mission, loiter, rtl, posctl")),
+        _ => Err(format!(
+            "'{s}' is not one of posctl, hold, rtl, mission (or 0, 3, 5)"
+        )),
     }
+}
+
+fn parse_ground_station(s: &str) -> Result<GroundStationAction, String> {
+    sitl::ground_station::parse_action(s)
 }
 
 fn main() -> ExitCode {
@@ -239,6 +267,9 @@ fn run(args: Args) -> Result<()> {
         adsb_noise_m: args.adsb_noise_m,
         adsb_latency: Duration::from_millis(args.adsb_latency_ms),
         px4_offboard_loss_mode: args.px4_offboard_loss,
+        ground_station: GroundStation {
+            actions: args.ground_station.clone(),
+        },
         link: LinkFaults {
             loss: args.loss,
             duplicate: args.duplicate,

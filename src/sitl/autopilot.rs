@@ -1278,7 +1278,6 @@ mod tests {
         );
     }
 
-
     fn flavour(f: Flavour, loss: FlightMode) -> Autopilot {
         Autopilot::new(
             f,
@@ -1397,7 +1396,13 @@ mod tests {
         let r = (ap.state().position() - entry).norm();
         assert!((r - radius).abs() < 10.0, "{r} m from the guided point");
         // Airspeeds outside the range are refused, as ArduPlane does.
-        let ev = ap.apply_command(t, Command::ChangeSpeed { speed: 3.0, ack: to });
+        let ev = ap.apply_command(
+            t,
+            Command::ChangeSpeed {
+                speed: 3.0,
+                ack: to,
+            },
+        );
         assert_eq!(
             ev,
             [Event::Ack {
@@ -1435,7 +1440,10 @@ mod tests {
                 keepalive: true,
             });
         }
-        assert_eq!(ap.guided_target(5_500), Some(GuidedTarget::Position(target)));
+        assert_eq!(
+            ap.guided_target(5_500),
+            Some(GuidedTarget::Position(target))
+        );
         let events = run(&mut ap, 5_000, 120_000);
         assert_eq!(events, []);
         let d = (ap.state().position() - target).norm();

@@ -31,8 +31,8 @@ use tokio::time::Instant;
 use tracing::{info, warn};
 
 use super::autopilot::{AckTo, Autopilot, Command, Event, GuidedTarget, Setpoint};
-use super::ground_station::{GROUND_STATION, GroundStationCommand};
 use super::clock::{Lockstep, Pacer, SimClock, TICK_MS, take_due};
+use super::ground_station::{GROUND_STATION, GroundStationCommand};
 use super::lossy::{Direction, LinkModel, LinkReport, POSITION_REPEAT_PERIOD};
 use super::mission::MissionServer;
 use super::modes::{self, FlightMode};
@@ -642,7 +642,10 @@ impl Engine {
             }
             self.ground_station_next += 1;
             let Some((message, cmd)) = self.ground_station_message(t, command) else {
-                warn!(?command, "sitl: ground-station command not expressible; skipped");
+                warn!(
+                    ?command,
+                    "sitl: ground-station command not expressible; skipped"
+                );
                 continue;
             };
             info!(t_s = t as f64 / 1000.0, ?command, "sitl: ground station");

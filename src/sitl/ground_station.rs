@@ -161,7 +161,9 @@ pub fn parse_action(text: &str) -> Result<GroundStationAction, String> {
     let (at, what) = text.split_once(':').ok_or_else(bad)?;
     let at: f64 = at.trim().parse().map_err(|_| bad())?;
     if !(at.is_finite() && at >= 0.0) {
-        return Err(format!("'{text}': the time must be a number of seconds >= 0"));
+        return Err(format!(
+            "'{text}': the time must be a number of seconds >= 0"
+        ));
     }
     let (verb, arg) = what.split_once('=').ok_or_else(bad)?;
     let point = |arg: &str| -> Result<Point, String> {

@@ -33,8 +33,8 @@ use crate::link::dialect::{
     MissionState, POSITION_TARGET_GLOBAL_INT_DATA, POSITION_TARGET_LOCAL_NED_DATA,
     PositionTargetTypemask, SET_POSITION_TARGET_GLOBAL_INT_DATA,
 };
-use crate::model::Point;
 use crate::link::{Link, LinkError, MavHeader, MavMessage, Signing};
+use crate::model::Point;
 use crate::model::{State, wrap_angle, wrap_heading};
 
 use super::clock::take_due;
@@ -365,7 +365,10 @@ pub(crate) fn set_position_target_global(
 /// takes it (PX4: main and sub mode in param2 and param3).
 pub(crate) fn set_mode_command(px4: bool, custom_mode: u32, target: Sender) -> MavMessage {
     let (p2, p3) = if px4 {
-        (((custom_mode >> 16) & 0xFF) as f32, (custom_mode >> 24) as f32)
+        (
+            ((custom_mode >> 16) & 0xFF) as f32,
+            (custom_mode >> 24) as f32,
+        )
     } else {
         (custom_mode as f32, 0.0)
     };
@@ -383,7 +386,11 @@ pub(crate) fn set_mode_command(px4: bool, custom_mode: u32, target: Sender) -> M
 /// `COMMAND_INT` `MAV_CMD_DO_REPOSITION` to `to` with
 /// `MAV_DO_REPOSITION_FLAGS_CHANGE_MODE`, default speed and radius, yaw
 /// unchanged, at the origin's altitude.
-pub(crate) fn reposition_command(frame: &LocalFrame, to: Point, target: Sender) -> Option<MavMessage> {
+pub(crate) fn reposition_command(
+    frame: &LocalFrame,
+    to: Point,
+    target: Sender,
+) -> Option<MavMessage> {
     let g = frame.from_local(to).ok()?;
     Some(MavMessage::COMMAND_INT(COMMAND_INT_DATA {
         command: MavCmd::MAV_CMD_DO_REPOSITION,
