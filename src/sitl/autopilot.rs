@@ -423,12 +423,13 @@ impl Autopilot {
         if let Some(f) = self.fly_to {
             return Some(GuidedTarget::Position(f.target));
         }
-        self.setpoint
-            .filter(|_| self.fresh(now))
-            .map(|sp| GuidedTarget::Velocity {
-                speed: self.limits.clamp(Input::new(sp.speed, sp.yaw_rate)).v,
-                yaw_rate: self.limits.clamp(Input::new(sp.speed, sp.yaw_rate)).u,
-            })
+        self.setpoint.filter(|_| self.fresh(now)).map(|sp| {
+            let flown = self.limits.clamp(Input::new(sp.speed, sp.yaw_rate));
+            GuidedTarget::Velocity {
+                speed: flown.v,
+                yaw_rate: flown.u,
+            }
+        })
     }
 
     fn is_multicopter(&self) -> bool {

@@ -410,7 +410,7 @@ impl Engine {
                 // heading, _DEFAULT 4 clears it; ArduPlane refuses other
                 // types and headings outside [0, 360).
                 let heading = match p[0] {
-                    t if t == 4.0 => Some(None),
+                    4.0 => Some(None),
                     t if (t == 0.0 || t == 1.0) && (0.0..360.0).contains(&p[1]) => {
                         Some(Some(f64::from(p[1]).to_radians()))
                     }
