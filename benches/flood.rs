@@ -15,10 +15,16 @@
 //!   and after each of four populations of 1 000 (each replacing the one
 //!   before: 4 000 aircraft heard in all); `VmHWM` at the end.
 //!
+//! - the time to split one 60 KB UDP datagram of garbage into frames
+//!   (`frame::split_datagram`, the first thing the link does with every
+//!   datagram): all `0xFE` (a MAVLink 1 frame start at every byte), random
+//!   bytes, and 60 KB of valid heartbeats for comparison.
+//!
 //! `cargo bench --bench flood` prints one JSON object on stdout
 //! (`-- --seconds S` of vehicle time per population, default 15: longer
 //! than `traffic.track_timeout_s`, so that each population ends up whole in
-//! the table).
+//! the table). `cargo bench --bench flood -- datagram` measures the
+//! datagrams alone.
 
 mod common;
 #[path = "../tests/support/mod.rs"]
@@ -131,7 +137,62 @@ fn gpi(f: &LocalFrame, t_ms: u64, own: State) -> MavMessage {
     })
 }
 
+/// The size of the garbage datagrams, bytes: near the largest UDP payload.
+const DATAGRAM_BYTES: usize = 60_000;
+/// Splits of each datagram timed.
+const DATAGRAM_RUNS: usize = 200;
+
+/// Median and max time to split each kind of 60 KB datagram, µs.
+fn datagrams() -> serde_json::Value {
+    let mut state = 0x2545_F491_u32;
+    let random: Vec<u8> = (0..DATAGRAM_BYTES)
+        .map(|_| {
+            state ^= state << 13;
+            state ^= state >> 17;
+            state ^= state << 5;
+            state as u8
+        })
+        .collect();
+    let heartbeat = encode(
+        support::inputs::AUTOPILOT,
+        &MavMessage::HEARTBEAT(intentcas::link::dialect::HEARTBEAT_DATA::default()),
+    );
+    let heartbeats: Vec<u8> = heartbeat
+        .iter()
+        .copied()
+        .cycle()
+        .take(DATAGRAM_BYTES / heartbeat.len().max(1) * heartbeat.len())
+        .collect();
+    let mut out = serde_json::Map::new();
+    for (name, datagram) in [
+        ("all_0xfe", vec![frame::MAGIC_V1; DATAGRAM_BYTES]),
+        ("random", random),
+        ("heartbeats", heartbeats),
+    ] {
+        let mut us = buffer(DATAGRAM_RUNS);
+        let mut frames = 0;
+        for _ in 0..DATAGRAM_RUNS {
+            frames = 0;
+            let t0 = Instant::now();
+            let discarded = frame::split_datagram(std::hint::black_box(&datagram), |_, _| {
+                frames += 1;
+            });
+            us.push(t0.elapsed().as_secs_f64() * 1e6);
+            std::hint::black_box(discarded);
+        }
+        let mut summary = percentiles(&mut us);
+        summary["bytes"] = json!(datagram.len());
+        summary["frames"] = json!(frames);
+        out.insert(format!("{name}_us"), summary);
+    }
+    serde_json::Value::Object(out)
+}
+
 fn main() {
+    if std::env::args().skip(1).any(|a| a == "datagram") {
+        println!("{}", json!({ "split_60kb_datagram": datagrams() }));
+        return;
+    }
     let seconds = arg("--seconds", 15.0).max(2.0);
     let config = Config::default();
     let settings = GuidanceSettings::from_config(&config);
@@ -232,6 +293,7 @@ fn main() {
             "peak_hwm": hwm_kb,
         },
         "overruns": pipeline.report().overruns,
+        "split_60kb_datagram": datagrams(),
     });
     println!("{report}");
 }
