@@ -103,6 +103,9 @@ pub const DEFAULT_HEARTBEAT_HZ: f64 = 1.0;
 pub const DEFAULT_MISSION_TIMEOUT_S: f64 = 1.5;
 /// Default retries of one mission-protocol request.
 pub const DEFAULT_MISSION_RETRIES: u32 = 5;
+/// Name of the signing timestamp file in the state directory, the default
+/// of `link.signing_timestamp_file`.
+pub const DEFAULT_SIGNING_TIMESTAMP_FILE: &str = "signing-timestamp";
 /// Connection-string schemes the `mavlink` crate opens.
 pub const CONNECTION_SCHEMES: [&str; 7] = [
     "udpin:",
@@ -809,9 +812,24 @@ pub struct LinkConfig {
     pub mission_timeout_s: f64,
     /// Retries of one mission-protocol request.
     pub mission_retries: u32,
+    /// The autopilot's UDP endpoint (`IP:PORT`, `udpin` only); unset: learned
+    /// from the autopilot's first heartbeat.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub autopilot_endpoint: Option<String>,
+    /// Further destinations of everything we send (`IP:PORT`, UDP links
+    /// only), e.g. a ground station.
+    pub outputs: Vec<String>,
     /// MAVLink 2 signing key: 32 bytes as 64 hex characters.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub signing_key: Option<String>,
+    /// A file holding the signing key as 64 hex characters (surrounding
+    /// whitespace ignored), readable by its owner only.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub signing_key_file: Option<std::path::PathBuf>,
+    /// Where the outgoing signing timestamp is kept across restarts; unset:
+    /// [`DEFAULT_SIGNING_TIMESTAMP_FILE`] in the state directory.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub signing_timestamp_file: Option<std::path::PathBuf>,
     /// Drop unsigned frames.
     pub require_signing: bool,
 }
@@ -828,7 +846,11 @@ impl Default for LinkConfig {
             heartbeat_hz: DEFAULT_HEARTBEAT_HZ,
             mission_timeout_s: DEFAULT_MISSION_TIMEOUT_S,
             mission_retries: DEFAULT_MISSION_RETRIES,
+            autopilot_endpoint: None,
+            outputs: Vec::new(),
             signing_key: None,
+            signing_key_file: None,
+            signing_timestamp_file: None,
             require_signing: false,
         }
     }
@@ -854,30 +876,90 @@ impl LinkConfig {
         }
         check_positive("link.heartbeat_hz", self.heartbeat_hz)?;
         check_positive("link.mission_timeout_s", self.mission_timeout_s)?;
+        self.autopilot_endpoint()?;
+        self.outputs()?;
         self.signing_key_bytes()?;
-        if self.require_signing && self.signing_key.is_none() {
+        if self.require_signing && self.signing_key.is_none() && self.signing_key_file.is_none() {
             return Err(ConfigError::invalid(
                 "link.require_signing",
-                "link.require_signing = true needs link.signing_key",
+                "link.require_signing = true needs link.signing_key or link.signing_key_file",
             ));
         }
         Ok(())
     }
 
-    /// The signing key as bytes, or `None` without one.
-    pub fn signing_key_bytes(&self) -> Result<Option<[u8; 32]>, ConfigError> {
-        let Some(hex) = &self.signing_key else {
+    /// The configured autopilot endpoint, `None` when it is to be learned.
+    pub fn autopilot_endpoint(&self) -> Result<Option<std::net::SocketAddr>, ConfigError> {
+        let key = "link.autopilot_endpoint";
+        let Some(text) = &self.autopilot_endpoint else {
             return Ok(None);
         };
-        parse_signing_key(hex).map(Some).map_err(|_| {
-            ConfigError::invalid(
-                "link.signing_key",
+        if !self.connect.starts_with("udpin:") {
+            return Err(ConfigError::invalid(
+                key,
                 format!(
-                    "link.signing_key must be exactly 64 hex characters (got {} characters)",
-                    hex.chars().count()
+                    "{key} applies to udpin links only (link.connect is `{}`: a udpout \
+                     link's autopilot is its destination, other links have one endpoint)",
+                    self.connect
                 ),
-            )
-        })
+            ));
+        }
+        parse_endpoint(key, text).map(Some)
+    }
+
+    /// The extra outputs.
+    pub fn outputs(&self) -> Result<Vec<std::net::SocketAddr>, ConfigError> {
+        if !self.outputs.is_empty() && !self.connect.starts_with("udp") {
+            return Err(ConfigError::invalid(
+                "link.outputs",
+                format!(
+                    "link.outputs needs a udpin, udpout or udpbcast link (link.connect is `{}`)",
+                    self.connect
+                ),
+            ));
+        }
+        self.outputs
+            .iter()
+            .enumerate()
+            .map(|(i, text)| parse_endpoint(&format!("link.outputs[{i}]"), text))
+            .collect()
+    }
+
+    /// The signing key as bytes, from `link.signing_key` or
+    /// `link.signing_key_file`, or `None` without one.
+    ///
+    /// The key file must hold the 64 hex characters (whitespace around them
+    /// is ignored) and must not be readable by group or others.
+    pub fn signing_key_bytes(&self) -> Result<Option<[u8; 32]>, ConfigError> {
+        match (&self.signing_key, &self.signing_key_file) {
+            (Some(_), Some(_)) => Err(ConfigError::invalid(
+                "link.signing_key_file",
+                "link.signing_key and link.signing_key_file are both set: give one",
+            )),
+            (Some(hex), None) => parse_signing_key(hex).map(Some).map_err(|_| {
+                ConfigError::invalid(
+                    "link.signing_key",
+                    format!(
+                        "link.signing_key must be exactly 64 hex characters (got {} characters)",
+                        hex.chars().count()
+                    ),
+                )
+            }),
+            (None, Some(path)) => read_signing_key_file(path).map(Some),
+            (None, None) => Ok(None),
+        }
+    }
+
+    /// The signing timestamp file in force: `link.signing_timestamp_file`,
+    /// else [`DEFAULT_SIGNING_TIMESTAMP_FILE`] in `state_dir`; `None` without
+    /// either.
+    pub fn signing_timestamp_file(
+        &self,
+        state_dir: Option<&Path>,
+    ) -> Option<std::path::PathBuf> {
+        self.signing_timestamp_file
+            .clone()
+            .or_else(|| state_dir.map(|d| d.join(DEFAULT_SIGNING_TIMESTAMP_FILE)))
     }
 
     /// The heartbeat period.
@@ -889,6 +971,48 @@ impl LinkConfig {
     pub fn mission_timeout(&self) -> Duration {
         Duration::from_secs_f64(self.mission_timeout_s)
     }
+}
+
+/// An `IP:PORT` endpoint.
+fn parse_endpoint(key: &str, text: &str) -> Result<std::net::SocketAddr, ConfigError> {
+    text.parse().map_err(|_| {
+        ConfigError::invalid(
+            key,
+            format!("{key} `{text}` must be IP:PORT (e.g. 192.168.1.10:14550, no host names)"),
+        )
+    })
+}
+
+/// Reads a signing key file, refusing one that others may read.
+fn read_signing_key_file(path: &Path) -> Result<[u8; 32], ConfigError> {
+    let key = "link.signing_key_file";
+    let shown = path.display();
+    let meta = std::fs::metadata(path)
+        .map_err(|e| ConfigError::invalid(key, format!("{key} {shown}: cannot read: {e}")))?;
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let mode = meta.permissions().mode() & 0o777;
+        if mode & 0o077 != 0 {
+            return Err(ConfigError::invalid(
+                key,
+                format!(
+                    "{key} {shown} is readable by group or others (mode {mode:04o}): \
+                     chmod 600 it, owned by the daemon's user"
+                ),
+            ));
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = meta;
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| ConfigError::invalid(key, format!("{key} {shown}: cannot read: {e}")))?;
+    parse_signing_key(text.trim()).map_err(|_| {
+        ConfigError::invalid(
+            key,
+            format!("{key} {shown} must hold exactly 64 hex characters"),
+        )
+    })
 }
 
 /// A MAVLink signing key that is not exactly 64 hex digits.

@@ -6,11 +6,15 @@
 //! datagram under an async lock; the crate's stream readers keep partial
 //! frames in their own buffers), which is what makes [`Link::recv`]
 //! cancel-safe.
+//!
+//! Who may speak for the autopilot on UDP, and where our frames go, is
+//! [`AutopilotPeer`]'s business: see the [module documentation](crate::link).
 
 use std::collections::VecDeque;
 use std::future::Future;
 use std::io;
 use std::net::{SocketAddr, ToSocketAddrs};
+use std::path::PathBuf;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicU8, AtomicU32, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -18,23 +22,62 @@ use std::time::Duration;
 
 use mavlink::{
     AsyncConnectable, AsyncConnection, AsyncMavConnection, ConnectionAddress, MAVLinkMessageRaw,
-    MAVLinkV1MessageRaw, MAVLinkV2MessageRaw, SigningConfig, SigningData, TcpConfig,
+    MAVLinkV1MessageRaw, MAVLinkV2MessageRaw, TcpConfig,
     error::{MessageReadError, MessageWriteError},
 };
 use tokio::net::UdpSocket;
 use tracing::{debug, info, warn};
 
 use super::frame::{self, FrameLayout, Scan};
+use super::signing::{Signer, SigningClock, SystemSigningClock, TimestampStore, Verdict};
 use super::{
-    Backoff, Identity, LinkError, MavHeader, MavMessage, MavlinkVersion, Rejection, Signing,
+    Backoff, DEFAULT_SIGNING_LINK_ID, Identity, LinkError, MavHeader, MavMessage, MavlinkVersion,
+    Rejection, Signing,
 };
+use crate::config::{Config, ConfigError, DEFAULT_AUTOPILOT_COMPONENT_ID, DEFAULT_AUTOPILOT_SYSTEM_ID};
 use crate::tlog::{TlogWriter, unix_time_us};
 
 /// A tlog shared between a link and whoever flushes or closes it.
 pub type SharedTlog = Arc<Mutex<TlogWriter>>;
 
+/// The autopilot a UDP link serves: the one endpoint allowed to use its
+/// ids, and where our frames go.
+///
+/// On `udpin` the endpoint is the configured one, or else the sender of the
+/// first HEARTBEAT carrying these ids (after the signing check), until
+/// [`Link::forget_autopilot_endpoint`]; on `udpout` and `udpbcast` it is
+/// the destination. Frames claiming these ids from anywhere else are
+/// refused ([`Rejection::WrongEndpoint`]). TCP, serial and file links have
+/// one endpoint, so there is nothing to pin.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct AutopilotPeer {
+    /// The autopilot's system id.
+    pub system_id: u8,
+    /// The autopilot's component id.
+    pub component_id: u8,
+    /// Its endpoint, fixed (`udpin` only; `link.autopilot_endpoint`); `None`:
+    /// learned from its first heartbeat.
+    pub endpoint: Option<SocketAddr>,
+}
+
+impl Default for AutopilotPeer {
+    fn default() -> Self {
+        Self {
+            system_id: DEFAULT_AUTOPILOT_SYSTEM_ID,
+            component_id: DEFAULT_AUTOPILOT_COMPONENT_ID,
+            endpoint: None,
+        }
+    }
+}
+
+impl AutopilotPeer {
+    fn is_claimed_by(&self, header: &MavHeader) -> bool {
+        header.system_id == u32::from(self.system_id) && header.component_id == self.component_id
+    }
+}
+
 /// How a link is set up beyond its connection string.
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct LinkOptions {
     /// Sender ids of everything we send.
     pub identity: Identity,
@@ -42,16 +85,91 @@ pub struct LinkOptions {
     pub signing: Option<Signing>,
     /// Reopen dropped TCP and serial connections; `None`: a drop is final.
     pub reconnect: Option<Backoff>,
+    /// The autopilot whose endpoint a UDP link pins. `None` (for tools and
+    /// simulators that answer whoever talks to them, e.g. log replay):
+    /// `udpin` replies to the sender of the last accepted frame and trusts
+    /// any sender with any ids.
+    pub autopilot: Option<AutopilotPeer>,
+    /// Further UDP destinations of everything we send (UDP links only), e.g.
+    /// a ground station. They get our frames even before the autopilot's
+    /// endpoint is known.
+    pub outputs: Vec<SocketAddr>,
+    /// Where the outgoing signing timestamp is kept across restarts (see
+    /// [`crate::link::signing`]); `None`: from the clock alone.
+    pub signing_timestamp_file: Option<PathBuf>,
+    /// The wall clock the signing timestamps follow.
+    pub signing_clock: Arc<dyn SigningClock>,
+}
+
+impl std::fmt::Debug for LinkOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LinkOptions")
+            .field("identity", &self.identity)
+            .field("signing", &self.signing)
+            .field("reconnect", &self.reconnect)
+            .field("autopilot", &self.autopilot)
+            .field("outputs", &self.outputs)
+            .field("signing_timestamp_file", &self.signing_timestamp_file)
+            .finish_non_exhaustive()
+    }
 }
 
 impl LinkOptions {
-    /// Options for `identity`, unsigned, reconnecting with the default backoff.
+    /// Options for `identity`, unsigned, reconnecting with the default
+    /// backoff, with no autopilot to pin (see [`LinkOptions::autopilot`]).
     pub fn new(identity: Identity) -> Self {
         Self {
             identity,
             signing: None,
             reconnect: Some(Backoff::default()),
+            autopilot: None,
+            outputs: Vec::new(),
+            signing_timestamp_file: None,
+            signing_clock: Arc::new(SystemSigningClock),
         }
+    }
+
+    /// The daemon's options from its configuration: our ids, the autopilot
+    /// (`link.autopilot_system_id`, `link.autopilot_component_id`,
+    /// `link.autopilot_endpoint`), `link.outputs`, signing (key from
+    /// `link.signing_key` or `link.signing_key_file`, link id
+    /// [`DEFAULT_SIGNING_LINK_ID`]) with its timestamp in
+    /// `link.signing_timestamp_file` or the state directory, reconnection
+    /// with the default backoff.
+    pub fn from_config(config: &Config) -> Result<Self, ConfigError> {
+        let link = &config.link;
+        let mut options = Self::new(Identity {
+            system_id: link.system_id,
+            component_id: link.component_id,
+        });
+        options.autopilot = Some(AutopilotPeer {
+            system_id: link.autopilot_system_id,
+            component_id: link.autopilot_component_id,
+            endpoint: link.autopilot_endpoint()?,
+        });
+        options.outputs = link.outputs()?;
+        options.signing = link.signing_key_bytes()?.map(|key| Signing {
+            key,
+            link_id: DEFAULT_SIGNING_LINK_ID,
+            require: link.require_signing,
+        });
+        if options.signing.is_some() {
+            let state_dir = config.daemon.state_dir();
+            options.signing_timestamp_file = link.signing_timestamp_file(state_dir.as_deref());
+            if options.signing_timestamp_file.is_none() {
+                warn!(
+                    "link: no state directory and no link.signing_timestamp_file: the signing \
+                     timestamp is not kept across restarts"
+                );
+            }
+        }
+        Ok(options)
+    }
+
+    /// `self` serving `autopilot`.
+    pub fn with_autopilot(mut self, autopilot: AutopilotPeer) -> Self {
+        self.autopilot = Some(autopilot);
+        self
     }
 }
 
@@ -91,6 +209,11 @@ pub struct LinkStats {
     pub rejected_unsigned: u64,
     /// Frames refused for a bad, replayed or stale signature.
     pub rejected_bad_signature: u64,
+    /// Frames refused for claiming the autopilot's ids from an endpoint
+    /// other than the autopilot's (or, on `udpin`, before its first heartbeat).
+    pub rejected_wrong_endpoint: u64,
+    /// Sends to an extra output that failed.
+    pub output_errors: u64,
     /// Bytes in UDP datagrams that held no valid frame (garbage, unknown ids,
     /// bad checksums, frames cut short).
     pub discarded_bytes: u64,
@@ -110,6 +233,8 @@ struct Counters {
     parse_errors: AtomicU64,
     rejected_unsigned: AtomicU64,
     rejected_bad_signature: AtomicU64,
+    rejected_wrong_endpoint: AtomicU64,
+    output_errors: AtomicU64,
     discarded_bytes: AtomicU64,
     drops: AtomicU64,
     connects: AtomicU64,
@@ -155,10 +280,22 @@ enum Conn {
 
 struct UdpConn {
     socket: Arc<UdpSocket>,
-    /// Where replies go: fixed for `udpout`, the last accepted sender for `udpin`.
+    /// Where our frames go, and with an autopilot the one endpoint that may
+    /// use its ids.
     peer: Mutex<Option<SocketAddr>>,
-    fixed_peer: bool,
+    rule: PeerRule,
     rx: tokio::sync::Mutex<UdpRx>,
+}
+
+/// How a UDP link's peer is set.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum PeerRule {
+    /// `udpout`/`udpbcast` destination, or a configured autopilot endpoint.
+    Fixed,
+    /// `udpin` with an autopilot: the sender of its first heartbeat.
+    AutopilotHeartbeat,
+    /// `udpin` without an autopilot: the sender of the last accepted frame.
+    LastSender,
 }
 
 struct UdpRx {
@@ -166,6 +303,9 @@ struct UdpRx {
     /// Frames from the last datagram not handed out yet.
     pending: VecDeque<(Vec<u8>, FrameLayout, SocketAddr)>,
 }
+
+/// HEARTBEAT's message id.
+const HEARTBEAT_ID: u32 = 0;
 
 /// The largest UDP payload there is; a datagram is read whole or not at all.
 const MAX_DATAGRAM: usize = 65_536;
@@ -182,8 +322,9 @@ pub struct Link {
     url: String,
     endpoint: Endpoint,
     identity: Identity,
-    signer: Option<SigningData>,
-    require_signed: bool,
+    signer: Option<Signer>,
+    autopilot: Option<AutopilotPeer>,
+    outputs: Vec<SocketAddr>,
     reconnect: Option<Backoff>,
     slot: Mutex<Option<Arc<Conn>>>,
     /// The reconnection attempt in progress, if any; its lock makes
@@ -260,15 +401,33 @@ impl Link {
     /// [`LinkOptions::reconnect`] `None` it tries once).
     pub async fn open(url: &str, options: LinkOptions) -> Result<Link, LinkError> {
         let endpoint = Endpoint::parse(url).await?;
-        let signer = options.signing.as_ref().map(|s| {
-            SigningData::from_config(SigningConfig::new(s.key, s.link_id, true, !s.require))
-        });
+        if !options.outputs.is_empty() && !matches!(endpoint, Endpoint::Udp(_)) {
+            return Err(LinkError::Url {
+                url: url.to_owned(),
+                reason: "extra outputs need a UDP link".into(),
+            });
+        }
+        let signer = match &options.signing {
+            Some(signing) => Some(
+                Signer::open(
+                    signing,
+                    Arc::clone(&options.signing_clock),
+                    options.signing_timestamp_file.clone().map(TimestampStore::new),
+                )
+                .map_err(|e| LinkError::SigningTimestamp {
+                    path: e.path,
+                    source: e.source,
+                })?,
+            ),
+            None => None,
+        };
         let link = Link {
             url: url.to_owned(),
             endpoint,
             identity: options.identity,
-            require_signed: options.signing.as_ref().is_some_and(|s| s.require),
             signer,
+            autopilot: options.autopilot,
+            outputs: options.outputs,
             reconnect: options.reconnect,
             slot: Mutex::new(None),
             reopening: tokio::sync::Mutex::new(None),
@@ -280,10 +439,17 @@ impl Link {
         };
         if let Endpoint::Udp(udp) = &link.endpoint {
             // A UDP "connection" is just the socket: there is nothing to wait for.
+            let configured = link.autopilot.and_then(|a| a.endpoint);
+            let (peer, rule) = match (udp.destination, configured, link.autopilot) {
+                (Some(destination), _, _) => (Some(destination), PeerRule::Fixed),
+                (None, Some(endpoint), _) => (Some(endpoint), PeerRule::Fixed),
+                (None, None, Some(_)) => (None, PeerRule::AutopilotHeartbeat),
+                (None, None, None) => (None, PeerRule::LastSender),
+            };
             let conn = Conn::Udp(UdpConn {
                 socket: Arc::clone(&udp.socket),
-                peer: Mutex::new(udp.destination),
-                fixed_peer: udp.destination.is_some(),
+                peer: Mutex::new(peer),
+                rule,
                 rx: tokio::sync::Mutex::new(UdpRx {
                     buf: vec![0; MAX_DATAGRAM],
                     pending: VecDeque::new(),
@@ -320,13 +486,58 @@ impl Link {
         }
     }
 
-    /// Where a UDP link sends: the fixed destination, or for `udpin` the
-    /// sender of the last accepted frame. `None` for other links.
+    /// Where a UDP link sends (besides its extra outputs): the destination
+    /// of `udpout`; on `udpin` the autopilot's endpoint (configured, or
+    /// learned from its first heartbeat), or without an autopilot the
+    /// sender of the last accepted frame. `None` for other links, and on
+    /// `udpin` before it is known.
     pub fn peer(&self) -> Option<SocketAddr> {
         match self.current().as_deref() {
             Some(Conn::Udp(udp)) => *lock(&udp.peer),
             _ => None,
         }
+    }
+
+    /// The autopilot's endpoint on a UDP link with an [`AutopilotPeer`]: the
+    /// only source accepted for its ids, and where our frames go. `None`
+    /// before it is known, without an autopilot, and on links with one
+    /// endpoint (TCP, serial, file).
+    pub fn autopilot_endpoint(&self) -> Option<SocketAddr> {
+        self.autopilot.and(self.peer())
+    }
+
+    /// Forgets a learned autopilot endpoint, so that the next heartbeat with
+    /// the autopilot's ids pins it again; returns the one forgotten.
+    ///
+    /// The daemon calls this when the link is lost: a rebooted SITL comes
+    /// back on a new port. Sends say [`LinkError::NoPeer`] until then. A
+    /// fixed endpoint (configured, or `udpout`'s destination) is kept.
+    pub fn forget_autopilot_endpoint(&self) -> Option<SocketAddr> {
+        let conn = self.current()?;
+        let Conn::Udp(udp) = conn.as_ref() else {
+            return None;
+        };
+        if udp.rule != PeerRule::AutopilotHeartbeat {
+            return None;
+        }
+        let forgotten = lock(&udp.peer).take();
+        if let Some(endpoint) = forgotten {
+            info!(url = %self.url, %endpoint, "link: autopilot endpoint forgotten; the next autopilot heartbeat pins it again");
+        }
+        forgotten
+    }
+
+    /// The timestamp the next signed frame will carry at least (10 µs units
+    /// since 2015-01-01); `None` without signing.
+    pub fn signing_timestamp(&self) -> Option<u64> {
+        self.signer.as_ref().map(Signer::next_timestamp)
+    }
+
+    /// Stores the signing timestamp now (e.g. at shutdown). Not needed for
+    /// correctness (see [`crate::link::signing`]); without signing or a
+    /// timestamp file it does nothing.
+    pub fn save_signing_timestamp(&self) -> io::Result<()> {
+        self.signer.as_ref().map_or(Ok(()), Signer::save)
     }
 
     /// Whether a connection is open now (UDP links always are).
@@ -344,6 +555,8 @@ impl Link {
             parse_errors: get(&c.parse_errors),
             rejected_unsigned: get(&c.rejected_unsigned),
             rejected_bad_signature: get(&c.rejected_bad_signature),
+            rejected_wrong_endpoint: get(&c.rejected_wrong_endpoint),
+            output_errors: get(&c.output_errors),
             discarded_bytes: get(&c.discarded_bytes),
             drops: get(&c.drops),
             connects: get(&c.connects),
@@ -410,7 +623,7 @@ impl Link {
         match &self.signer {
             Some(signer) => {
                 raw.serialize_message_for_signing(header, message);
-                signer.sign_message(&mut raw);
+                signer.sign(&mut raw);
             }
             None => raw.serialize_message(header, message),
         }
@@ -524,20 +737,54 @@ impl Link {
             })
         };
         if let Some(signer) = &self.signer {
-            if layout.signed {
-                let mut buf = [0u8; mavlink::consts::MAX_FRAME_SIZE];
-                if let Some(dst) = buf.get_mut(..bytes.len()) {
-                    dst.copy_from_slice(&bytes);
+            match signer.verify(&bytes, layout.signed) {
+                Verdict::Valid | Verdict::UnsignedAccepted => {}
+                Verdict::UnsignedRefused => {
+                    return refuse(Rejection::Unsigned, &self.counters.rejected_unsigned);
                 }
-                let raw = MAVLinkV2MessageRaw::from_bytes_unparsed(buf);
-                if !signer.verify_signature(&raw) {
+                Verdict::Bad => {
                     return refuse(
                         Rejection::BadSignature,
                         &self.counters.rejected_bad_signature,
                     );
                 }
-            } else if self.require_signed {
-                return refuse(Rejection::Unsigned, &self.counters.rejected_unsigned);
+            }
+        }
+        let udp = match (conn, from) {
+            (Conn::Udp(udp), Some(from)) => Some((udp, from)),
+            _ => None,
+        };
+        let claims_autopilot = self.autopilot.filter(|a| a.is_claimed_by(&layout.header));
+        if let (Some((udp, from)), Some(_)) = (udp, claims_autopilot) {
+            let peer = *lock(&udp.peer);
+            // Before its first heartbeat only a heartbeat may speak for it.
+            let allowed = match peer {
+                Some(peer) => peer == from,
+                None => layout.message_id == HEARTBEAT_ID,
+            };
+            if !allowed {
+                let n = self
+                    .counters
+                    .rejected_wrong_endpoint
+                    .fetch_add(1, Ordering::Relaxed)
+                    + 1;
+                // Rate-limited: the 1st, 2nd, 4th, 8th... refusal.
+                if n.is_power_of_two() {
+                    warn!(
+                        url = %self.url,
+                        %from,
+                        autopilot_endpoint = ?peer,
+                        message_id = layout.message_id,
+                        refused = n,
+                        "link: refused a frame claiming the autopilot's ids from another endpoint"
+                    );
+                }
+                return Err(LinkError::Rejected {
+                    system_id: layout.header.system_id,
+                    component_id: layout.header.component_id,
+                    message_id: layout.message_id,
+                    reason: Rejection::WrongEndpoint,
+                });
             }
         }
         let message = match frame::decode(&bytes, &layout) {
@@ -552,13 +799,24 @@ impl Link {
                 });
             }
         };
-        if let (Conn::Udp(udp), Some(from)) = (conn, from)
-            && !udp.fixed_peer
-        {
-            let mut peer = lock(&udp.peer);
-            if *peer != Some(from) {
-                info!(url = %self.url, %from, "link: replying to new peer");
-                *peer = Some(from);
+        if let Some((udp, from)) = udp {
+            let learn = match udp.rule {
+                PeerRule::Fixed => false,
+                PeerRule::LastSender => true,
+                PeerRule::AutopilotHeartbeat => {
+                    claims_autopilot.is_some() && matches!(message, MavMessage::HEARTBEAT(_))
+                }
+            };
+            if learn {
+                let mut peer = lock(&udp.peer);
+                if *peer != Some(from) {
+                    if udp.rule == PeerRule::AutopilotHeartbeat {
+                        info!(url = %self.url, %from, "link: autopilot endpoint learned from its heartbeat");
+                    } else {
+                        info!(url = %self.url, %from, "link: replying to new peer");
+                    }
+                    *peer = Some(from);
+                }
             }
         }
         bump(&self.counters.frames_in);
@@ -600,7 +858,7 @@ impl Link {
 
     fn can_send(&self, conn: &Conn) -> Result<(), LinkError> {
         let nowhere = match conn {
-            Conn::Udp(udp) => lock(&udp.peer).is_none(),
+            Conn::Udp(udp) => lock(&udp.peer).is_none() && self.outputs.is_empty(),
             Conn::Crate(_) => matches!(self.endpoint, Endpoint::Crate(_, Kind::File)),
         };
         if nowhere {
@@ -615,13 +873,35 @@ impl Link {
         match conn.as_ref() {
             Conn::Udp(udp) => {
                 let peer = *lock(&udp.peer);
-                let Some(peer) = peer else {
-                    return Err(LinkError::NoPeer);
+                let to_peer = match peer {
+                    Some(peer) => Some(udp.socket.send_to(bytes, peer).await),
+                    None => None,
                 };
-                udp.socket
-                    .send_to(bytes, peer)
-                    .await
-                    .map_err(LinkError::Io)?;
+                let mut to_outputs = false;
+                for output in self.outputs.iter().filter(|o| Some(**o) != peer) {
+                    match udp.socket.send_to(bytes, output).await {
+                        Ok(_) => to_outputs = true,
+                        Err(e) => {
+                            // A ground station that is away must not fail
+                            // the autopilot's setpoints: count it and go on.
+                            let n = self.counters.output_errors.fetch_add(1, Ordering::Relaxed) + 1;
+                            if n.is_power_of_two() {
+                                warn!(url = %self.url, %output, error = %e, failed = n, "link: cannot send to extra output");
+                            }
+                        }
+                    }
+                }
+                match to_peer {
+                    Some(Ok(_)) => {}
+                    Some(Err(e)) => return Err(LinkError::Io(e)),
+                    None => {
+                        if to_outputs {
+                            bump(&self.counters.frames_out);
+                            self.tap(bytes);
+                        }
+                        return Err(LinkError::NoPeer);
+                    }
+                }
             }
             Conn::Crate(c) => match c.send_raw(&raw).await {
                 Ok(0) => return Err(LinkError::NoPeer),

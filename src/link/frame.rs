@@ -270,26 +270,128 @@ pub fn encode(
 /// bytes were not part of one: garbage, frames cut short, unknown ids, bad
 /// checksums.
 ///
-/// A candidate that fails is skipped one byte at a time, because a real
-/// frame may start inside it (a length byte that happens to be `0xFD`).
 /// This is what the link does with each UDP datagram, and what the fuzz
-/// target and the robustness tests drive.
-pub fn split_datagram(datagram: &[u8], mut frame_found: impl FnMut(&[u8], FrameLayout)) -> usize {
+/// target and the robustness tests drive. See [`split_datagram_counted`] for
+/// why its cost is linear in the datagram's length.
+pub fn split_datagram(datagram: &[u8], frame_found: impl FnMut(&[u8], FrameLayout)) -> usize {
+    split_datagram_counted(datagram, frame_found).discarded
+}
+
+/// What splitting one datagram found and what it cost.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Split {
+    /// Bytes that were not part of a valid frame.
+    pub discarded: usize,
+    /// Frames handed out.
+    pub frames: usize,
+    /// Candidates whose checksum was computed.
+    pub checksums: usize,
+    /// Bytes run through the checksum, over all candidates.
+    pub checksum_bytes: usize,
+    /// The checksum budget ran out and the rest of the datagram was
+    /// discarded unread.
+    pub budget_exhausted: bool,
+}
+
+/// Checksum work allowed per datagram, as a multiple of its length (plus one
+/// largest frame). Valid frames cost their own length once; only garbage
+/// made to look like frame after frame comes near this.
+pub const CHECKSUM_BUDGET_FACTOR: usize = 4;
+
+/// [`split_datagram`], saying how much checksum work it did.
+///
+/// A candidate that fails is skipped one byte at a time, because a real
+/// frame may start inside it (a length byte that happens to be `0xFD`). So
+/// that this stays linear in the datagram's length, a candidate's checksum
+/// (up to 280 bytes of CRC) is computed only when its header is plausible
+/// ([`plausible`]: a known message id, and for MAVLink 1 the id's payload
+/// length); 60 KB of `0xFE` then costs no checksum at all. Garbage built to
+/// pass that test at many offsets is bounded by a budget of
+/// [`CHECKSUM_BUDGET_FACTOR`] times the datagram's length: past it the rest
+/// of the datagram is discarded. A datagram comes from one sender, so that
+/// sender's own garbage is all the budget can cost.
+pub fn split_datagram_counted(
+    datagram: &[u8],
+    mut frame_found: impl FnMut(&[u8], FrameLayout),
+) -> Split {
+    let mut split = Split::default();
+    let budget = CHECKSUM_BUDGET_FACTOR
+        .saturating_mul(datagram.len())
+        .saturating_add(mavlink::consts::MAX_FRAME_SIZE);
     let mut at = 0;
-    let mut discarded = 0;
     while let Some(rest) = datagram.get(at..).filter(|r| !r.is_empty()) {
         if let Scan::Frame(layout) = scan(rest)
-            && check(rest, &layout) == Checksum::Valid
-            && let Some(bytes) = rest.get(..layout.len)
+            && plausible(&layout)
         {
-            frame_found(bytes, layout);
-            at += layout.len;
-            continue;
+            if split.checksum_bytes >= budget {
+                split.budget_exhausted = true;
+                split.discarded += rest.len();
+                break;
+            }
+            split.checksums += 1;
+            split.checksum_bytes += layout.checksum_offset();
+            if check(rest, &layout) == Checksum::Valid
+                && let Some(bytes) = rest.get(..layout.len)
+            {
+                frame_found(bytes, layout);
+                split.frames += 1;
+                at += layout.len;
+                continue;
+            }
         }
         at += 1;
-        discarded += 1;
+        split.discarded += 1;
     }
-    discarded
+    split
+}
+
+/// Whether a header is worth checking: the dialect knows the message id and,
+/// for MAVLink 1, the payload length is the message's (MAVLink 1 carries the
+/// base fields only, never truncated, never extended).
+///
+/// MAVLink 2 lengths are not held to the id: senders cut trailing zeros off
+/// (down to one byte), and a sender built from a newer definition may send
+/// extension fields this dialect lacks, which the decoder ignores.
+pub fn plausible(layout: &FrameLayout) -> bool {
+    let Some(bounds) = payload_bounds(layout.message_id) else {
+        return false;
+    };
+    match layout.version {
+        MavlinkVersion::V1 => layout.payload_len == usize::from(bounds.v1_len),
+        MavlinkVersion::V2 => layout.payload_len >= 1,
+    }
+}
+
+/// What the dialect says of one message id's payload.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct PayloadBounds {
+    /// Payload length of the base fields (the MAVLink 1 form), bytes.
+    v1_len: u8,
+}
+
+/// The payload bounds of every message the dialect defines, computed once.
+fn payload_bounds(message_id: u32) -> Option<PayloadBounds> {
+    use std::collections::HashMap;
+    use std::sync::OnceLock;
+    static TABLE: OnceLock<HashMap<u32, PayloadBounds>> = OnceLock::new();
+    let table = TABLE.get_or_init(|| {
+        // Every id the dialect defines is below 2^16 (the largest in
+        // ardupilotmega is in the 50 000s); ids above are unknown.
+        (0..=u32::from(u16::MAX))
+            .filter_map(|id| {
+                let message = MavMessage::default_message_from_id(id)?;
+                let mut buf = [0u8; u8::MAX as usize];
+                let v1_len = message.ser(MavlinkVersion::V1, &mut buf);
+                Some((
+                    id,
+                    PayloadBounds {
+                        v1_len: u8::try_from(v1_len).unwrap_or(u8::MAX),
+                    },
+                ))
+            })
+            .collect()
+    });
+    table.get(&message_id).copied()
 }
 
 #[cfg(test)]

@@ -13,8 +13,8 @@
 //!
 //! | connection string | what it opens | replies go to | reconnects |
 //! | --- | --- | --- | --- |
-//! | `udpin:ADDR:PORT` | a UDP socket bound to ADDR:PORT (port 0: any free port, see [`Link::local_addr`]) | whoever sent the last accepted frame ([`Link::peer`]) | no need |
-//! | `udpout:ADDR:PORT` | a UDP socket on a free local port | ADDR:PORT | no need |
+//! | `udpin:ADDR:PORT` | a UDP socket bound to ADDR:PORT (port 0: any free port, see [`Link::local_addr`]) | the autopilot's endpoint ([`Link::autopilot_endpoint`]): configured, or learned from the first HEARTBEAT with the autopilot's ids; [`LinkError::NoPeer`] until then. Without an [`AutopilotPeer`] (tools, simulators): the sender of the last accepted frame | no need |
+//! | `udpout:ADDR:PORT` | a UDP socket on a free local port | ADDR:PORT (the autopilot's endpoint) | no need |
 //! | `udpbcast:ADDR:PORT` | as `udpout`, allowed to send to a broadcast address | ADDR:PORT | no need |
 //! | `tcpin:ADDR:PORT` | a TCP listener; serves one client at a time | the client | waits for the next client |
 //! | `tcpout:ADDR:PORT` | a TCP connection to a server | the server | yes, with backoff |
@@ -24,6 +24,24 @@
 //! These are the strings of MAVProxy, pymavlink and mavlink-router users
 //! (`udpin:0.0.0.0:14550` for a simulator's `udpout`, `tcpout:127.0.0.1:5760`
 //! for ArduPilot SITL, `serial:/dev/ttyAMA0:921600` on a companion computer).
+//! UDP links also send everything to their extra outputs
+//! ([`LinkOptions::outputs`], `link.outputs`), e.g. a ground station.
+//!
+//! ## One trusted autopilot endpoint
+//!
+//! A UDP socket hears anyone who can reach it. With an [`AutopilotPeer`]
+//! (the daemon's [`LinkOptions::from_config`]), a frame whose header carries
+//! the autopilot's system and component ids is accepted only from the
+//! autopilot's endpoint; from any other it is refused as
+//! [`Rejection::WrongEndpoint`] and counted
+//! ([`LinkStats::rejected_wrong_endpoint`]). So a third party cannot take our
+//! setpoints over with its heartbeats, nor feed us the own aircraft's
+//! position, attitude or mission under the autopilot's ids. Frames with
+//! other ids (a ground station, an ADS-B receiver) are accepted from anyone:
+//! what to make of them is the daemon's business. The endpoint is pinned
+//! after the signing check, so with signing required only a key holder can
+//! pin it. After link loss the daemon calls [`Link::forget_autopilot_endpoint`]
+//! so that a rebooted autopilot on a new port is learned again.
 //!
 //! ## Why UDP is ours and the rest is the crate's
 //!
@@ -37,8 +55,9 @@
 //! such datagrams — and (b) any datagram at all, garbage or unsigned, from
 //! anyone, redirects our setpoints to its sender; until the first datagram
 //! arrives it drops what we send and reports success. Ours parses each
-//! datagram on its own (MAVLink over UDP never splits a frame), moves the reply
-//! address only on a frame it accepted (after the signing check), and says
+//! datagram on its own (MAVLink over UDP never splits a frame), in time
+//! linear in its length ([`frame::split_datagram_counted`]), sends only to
+//! the autopilot's endpoint (and the extra outputs), and says
 //! [`LinkError::NoPeer`] instead of dropping silently.
 //!
 //! ## Errors and what to do with them
@@ -52,9 +71,16 @@
 //!
 //! ## Known limitations
 //!
-//! - `udpin` answers one peer, the last one heard, as pymavlink and MAVProxy
-//!   do; a second ground station on the same port takes our replies over. Use
-//!   mavlink-router to fan out.
+//! - On `udpin` without a configured `link.autopilot_endpoint`, whoever sends
+//!   the first heartbeat with the autopilot's ids (or the first after
+//!   [`Link::forget_autopilot_endpoint`]) is taken as the autopilot. Without
+//!   signing, a third party that beats the autopilot to it (at start-up or
+//!   after a link loss) wins; configure the endpoint or require signing
+//!   where that matters. Behind mavlink-router every frame comes from the
+//!   router's one endpoint, so the pin cannot tell the senders behind it
+//!   apart.
+//! - Extra outputs only send: nothing is read from them but what arrives on
+//!   the link's own socket. They are for UDP links only.
 //! - `tcpin` serves one client at a time (the crate accepts one stream); a
 //!   second client waits in the listen backlog until the first one leaves.
 //! - The crate's serial reader retries every read error but end-of-file by
@@ -70,15 +96,17 @@
 //!   out as [`LinkError::Parse`] (and is in the tlog all the same).
 //! - No MAVLink 2 32-bit system ids (a crate extension, not standard MAVLink):
 //!   such frames are refused.
-//! - Signature timestamps come from the system clock (MAVLink's rule); a
-//!   receiver whose clock is more than a minute ahead of ours refuses our
-//!   first signed frames as stale.
+//! - Signature timestamps follow the system clock and never go back across
+//!   restarts ([`signing`]: kept in a file); a receiver whose timestamp is
+//!   more than a minute ahead of ours still refuses our first signed frames
+//!   as stale.
 
 mod connection;
 pub mod frame;
 pub mod mission;
+pub mod signing;
 
-pub use connection::{Link, LinkOptions, LinkStats, Received, SharedTlog};
+pub use connection::{AutopilotPeer, Link, LinkOptions, LinkStats, Received, SharedTlog};
 pub use mavlink::dialects::ardupilotmega as dialect;
 pub use mavlink::{MavHeader, MavlinkVersion};
 
@@ -95,6 +123,8 @@ use crate::config::{DEFAULT_COMPONENT_ID, DEFAULT_SYSTEM_ID};
 pub const DEFAULT_BACKOFF_INITIAL: Duration = Duration::from_millis(250);
 /// Longest wait between reconnection attempts.
 pub const DEFAULT_BACKOFF_MAX: Duration = Duration::from_secs(5);
+/// The signing link id of the daemon's one link (MAVLink's per-channel id).
+pub const DEFAULT_SIGNING_LINK_ID: u8 = 0;
 
 /// Who we are on the link: the sender ids of everything we send.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -185,6 +215,10 @@ pub enum Rejection {
     /// The signature does not verify under our key, or its timestamp is not
     /// newer than the last one of its stream (a replay).
     BadSignature,
+    /// The frame claims the autopilot's ids but comes from another UDP
+    /// endpoint than the autopilot's (or, on `udpin`, is not a heartbeat and
+    /// comes before the autopilot's first one).
+    WrongEndpoint,
 }
 
 impl std::fmt::Display for Rejection {
@@ -192,6 +226,9 @@ impl std::fmt::Display for Rejection {
         f.write_str(match self {
             Rejection::Unsigned => "unsigned, and signing is required",
             Rejection::BadSignature => "bad, replayed or stale signature",
+            Rejection::WrongEndpoint => {
+                "claims the autopilot's ids from an endpoint other than the autopilot's"
+            }
         })
     }
 }
@@ -227,9 +264,10 @@ pub enum LinkError {
     /// of a file). With reconnection on, the next `recv` reconnects.
     #[error("link closed")]
     Closed,
-    /// Nowhere to send: a `udpin` link that has not heard a frame yet, or a
+    /// Nowhere to send: a `udpin` link whose autopilot endpoint is not known
+    /// yet (no heartbeat from it; extra outputs still got the frame), or a
     /// `file:` link.
-    #[error("nowhere to send yet: no peer has sent us a frame")]
+    #[error("nowhere to send yet: the autopilot's endpoint is not known")]
     NoPeer,
     /// A frame with a valid checksum that cannot be decoded (e.g. an enum field
     /// holding a value the dialect does not define). The link goes on.
@@ -255,6 +293,16 @@ pub enum LinkError {
         message_id: u32,
         /// Why.
         reason: Rejection,
+    },
+    /// The signing timestamp file cannot be read or written when the link
+    /// opens.
+    #[error("signing timestamp file {}: {source}", .path.display())]
+    SigningTimestamp {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What the system said.
+        #[source]
+        source: std::io::Error,
     },
     /// Bytes given to [`Link::send_frame_bytes`] are not one complete frame.
     #[error("not one complete MAVLink frame ({len} bytes)")]
