@@ -28,6 +28,7 @@ use crate::model::{INTRUDER_LIMITS, Limits, OWNSHIP_LIMITS};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use std::fmt;
+use std::net::SocketAddr;
 use std::path::Path;
 use std::str::FromStr;
 use std::time::Duration;
@@ -86,6 +87,15 @@ pub const DEFAULT_MAX_THREATS: usize = 5;
 pub const DEFAULT_SPEED_CEILING_MPS: f64 = 150.0;
 /// Default bound of the turn-rate disturbance on traffic, deg/s (paper).
 pub const DEFAULT_DISTURBANCE_DPS: f64 = 0.5;
+/// Default cap on the mission items downloaded from one traffic system:
+/// more than either autopilot stores on a typical board (ArduPilot about 700
+/// without SD-card mission storage, PX4 500: dataman `NUM_MISSIONS_SUPPORTED`
+/// on NuttX), so a real mission is whole and a forged `MISSION_COUNT` of
+/// 65 535 costs 1000 items.
+pub const DEFAULT_MAX_MISSION_ITEMS: usize = 1_000;
+/// Default cap on the mission items of all traffic systems together: eight
+/// whole missions at the per-system cap, about half a megabyte.
+pub const DEFAULT_MAX_MISSION_ITEMS_TOTAL: usize = 8_000;
 
 /// Default MAVLink connection string.
 pub const DEFAULT_CONNECT: &str = "udpin:0.0.0.0:14550";
@@ -666,6 +676,45 @@ pub struct TrafficConfig {
     /// are the own aircraft heard through its own receiver, not traffic (as
     /// ArduPilot's `ADSB_ICAO_ID`). Unset: no report is taken for our own.
     pub own_icao: Option<u32>,
+    /// Who may be traffic: a traffic message is taken only from a sender
+    /// whose system id or endpoint is listed. Empty: anyone.
+    pub sources: Vec<TrafficSource>,
+    /// Most mission items downloaded from one traffic system: a longer
+    /// mission is downloaded up to this many (its first items).
+    pub max_mission_items: usize,
+    /// Most mission items of all traffic systems together, downloads in
+    /// progress included: beyond it the mission completed longest ago
+    /// gives way.
+    pub max_mission_items_total: usize,
+}
+
+/// One entry of `traffic.sources`: a MAVLink system id (a TOML integer) or
+/// a UDP endpoint (a string `"IP:PORT"`, the sender's address as the link
+/// sees it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(
+    untagged,
+    expecting = "a system id (an integer from 1 to 255) or an endpoint (a string \"IP:PORT\")"
+)]
+pub enum TrafficSource {
+    /// Every sender with this MAVLink system id, wherever it is.
+    System(u8),
+    /// Every sender at this address and port, whatever ids it claims.
+    Endpoint(SocketAddr),
+}
+
+impl TrafficSource {
+    /// Whether a message from `system_id` that arrived from `from` (`None`:
+    /// not known, as in a replay or on a serial link) is this source's.
+    pub fn matches(&self, system_id: u32, from: Option<SocketAddr>) -> bool {
+        match *self {
+            TrafficSource::System(id) => u32::from(id) == system_id,
+            // A dual-stack socket reports IPv4 senders as IPv4-mapped IPv6.
+            TrafficSource::Endpoint(addr) => from.is_some_and(|f| {
+                f.port() == addr.port() && f.ip().to_canonical() == addr.ip().to_canonical()
+            }),
+        }
+    }
 }
 
 impl Default for TrafficConfig {
@@ -679,6 +728,9 @@ impl Default for TrafficConfig {
             speed_ceiling_mps: DEFAULT_SPEED_CEILING_MPS,
             disturbance_dps: DEFAULT_DISTURBANCE_DPS,
             own_icao: None,
+            sources: Vec::new(),
+            max_mission_items: DEFAULT_MAX_MISSION_ITEMS,
+            max_mission_items_total: DEFAULT_MAX_MISSION_ITEMS_TOTAL,
         }
     }
 }
@@ -719,7 +771,45 @@ impl TrafficConfig {
                 ),
             ));
         }
+        for source in &self.sources {
+            match source {
+                TrafficSource::System(0) => {
+                    return Err(ConfigError::invalid(
+                        "traffic.sources",
+                        "traffic.sources: system id 0 is no MAVLink system (1 to 255)",
+                    ));
+                }
+                TrafficSource::Endpoint(addr) if addr.port() == 0 => {
+                    return Err(ConfigError::invalid(
+                        "traffic.sources",
+                        format!("traffic.sources: endpoint {addr} has port 0, which no sender has"),
+                    ));
+                }
+                _ => {}
+            }
+        }
+        if self.max_mission_items == 0 {
+            return Err(ConfigError::invalid(
+                "traffic.max_mission_items",
+                "traffic.max_mission_items must be >= 1",
+            ));
+        }
+        if self.max_mission_items_total < self.max_mission_items {
+            return Err(ConfigError::invalid(
+                "traffic.max_mission_items_total",
+                format!(
+                    "traffic.max_mission_items_total must be >= traffic.max_mission_items ({} < {})",
+                    self.max_mission_items_total, self.max_mission_items
+                ),
+            ));
+        }
         check_non_negative("traffic.disturbance_dps", self.disturbance_dps)
+    }
+
+    /// Whether a traffic message from `system_id` that arrived from `from`
+    /// may be taken (see [`TrafficConfig::sources`]).
+    pub fn accepts(&self, system_id: u32, from: Option<SocketAddr>) -> bool {
+        self.sources.is_empty() || self.sources.iter().any(|s| s.matches(system_id, from))
     }
 
     /// The limits assumed for an intruder of unknown speed (rad/s inside).
@@ -1205,6 +1295,26 @@ mod tests {
                 "traffic.speed_ceiling_mps",
                 "traffic.assumed_speed_mps",
             ),
+            (
+                "[traffic]\nsources = [0]",
+                "traffic.sources",
+                "system id 0",
+            ),
+            (
+                "[traffic]\nsources = [\"10.0.0.1:0\"]",
+                "traffic.sources",
+                "port 0",
+            ),
+            (
+                "[traffic]\nmax_mission_items = 0",
+                "traffic.max_mission_items",
+                ">= 1",
+            ),
+            (
+                "[traffic]\nmax_mission_items = 10\nmax_mission_items_total = 9",
+                "traffic.max_mission_items_total",
+                ">= traffic.max_mission_items",
+            ),
             ("[link]\nsystem_id = 0", "link.system_id", "1..=255"),
             (
                 "[link]\nautopilot_component_id = 0",
@@ -1253,6 +1363,34 @@ mod tests {
     }
 
     #[test]
+    fn traffic_sources_are_system_ids_or_endpoints() {
+        let c = Config::from_toml_str(
+            "[traffic]\nsources = [7, \"192.168.1.20:14555\", \"[fe80::1]:14550\"]",
+        )
+        .unwrap();
+        let lan: SocketAddr = "192.168.1.20:14555".parse().unwrap();
+        assert_eq!(
+            c.traffic.sources,
+            [
+                TrafficSource::System(7),
+                TrafficSource::Endpoint(lan),
+                TrafficSource::Endpoint("[fe80::1]:14550".parse().unwrap()),
+            ]
+        );
+        let t = &c.traffic;
+        assert!(t.accepts(7, None), "by system id, endpoint unknown");
+        assert!(!t.accepts(8, None), "an endpoint entry needs the endpoint");
+        assert!(t.accepts(8, Some(lan)), "by endpoint, whatever the id");
+        let mapped: SocketAddr = "[::ffff:192.168.1.20]:14555".parse().unwrap();
+        assert!(t.accepts(8, Some(mapped)), "IPv4-mapped from a dual-stack socket");
+        let other_port: SocketAddr = "192.168.1.20:14556".parse().unwrap();
+        assert!(!t.accepts(8, Some(other_port)));
+        assert!(TrafficConfig::default().accepts(200, None), "empty: anyone");
+        let e = err("[traffic]\nsources = [7, \"somehost:14550\"]").to_string();
+        assert!(e.contains("a system id") && e.contains("IP:PORT"), "{e}");
+    }
+
+    #[test]
     fn parse_errors_are_one_line_with_position_and_key() {
         let cases = [
             (
@@ -1276,6 +1414,16 @@ mod tests {
                 "[ownship]\nspeed_mps = [6]",
                 "<config>:2:13",
                 "ownship.speed_mps",
+            ),
+            (
+                "[traffic]\nsources = [7, \"somehost:14550\"]",
+                "<config>:2:16",
+                "traffic.sources[1]",
+            ),
+            (
+                "[traffic]\nsources = [256]",
+                "<config>:2:12",
+                "traffic.sources[0]",
             ),
         ];
         for (text, location, key) in cases {

@@ -14,15 +14,27 @@
 //!   `HOME_POSITION`, `MISSION_CURRENT`) only from the configured autopilot
 //!   system *and* component id; anything else claiming to be the own
 //!   aircraft is traffic or ignored;
-//! - traffic from `ADSB_VEHICLE` (anyone: ADS-B receivers are components of
-//!   the own system), `UTM_GLOBAL_POSITION` (anyone, except the autopilot's
-//!   own broadcast of itself, which PX4 sends) and `GLOBAL_POSITION_INT` of
-//!   other MAVLink systems whose heartbeat says they are aircraft;
-//!   [`traffic`] fuses them into one track per aircraft;
-//! - intent: a MAVLink traffic system's mission (downloaded by the caller
-//!   and given with [`World::set_system_mission`]) is [`Intent::Route`](crate::prediction::Intent::Route); the
+//! - traffic from `ADSB_VEHICLE` (ADS-B receivers are components of the own
+//!   system), `UTM_GLOBAL_POSITION` (except the autopilot's own broadcast of
+//!   itself, which PX4 sends) and `GLOBAL_POSITION_INT` of other MAVLink
+//!   systems whose heartbeat says they are aircraft, from any sender or, when
+//!   `traffic.sources` lists some, from those only ([`World::apply_from`]
+//!   knows the sender's endpoint); [`traffic`] fuses them into one track per
+//!   aircraft;
+//! - intent: a MAVLink traffic system's mission (downloaded by
+//!   [`TrafficMissions`], bounded per system and in all, and given with
+//!   [`World::set_system_mission`]) is [`Intent::Route`](crate::prediction::Intent::Route); the
 //!   `next_lat/lon` of `UTM_GLOBAL_POSITION` is [`Intent::Next`](crate::prediction::Intent::Next); otherwise
 //!   [`Intent::None`](crate::prediction::Intent::None) (a straight line).
+//!
+//! What no single message can do: reset or move the vehicle clock by more
+//! than [`MAX_CLOCK_STEP_MS`] ([`clock`]: a jump is believed when the next
+//! message agrees), move the own position further than the speed ceiling
+//! allows in the time the clock says has passed (a position that does is
+//! believed only after a series of them agree), or change the autopilot's
+//! mode or armed state as the world shows it (two heartbeats in a row must
+//! agree): so no one message stands the daemon down or keeps it from
+//! engaging.
 //!
 //! Units and frames: the local NED plane of [`crate::geo::LocalFrame`] around
 //! the first own position heard (or `HOME_POSITION` when it comes first; the
@@ -47,13 +59,18 @@
 //! aircraft (the worst case for a straight-line prediction).
 
 mod autopilot;
+pub mod clock;
+pub mod missions;
 mod own;
 pub mod plausibility;
 mod reports;
 mod snapshot;
+#[cfg(test)]
+mod tests;
 pub mod traffic;
 
 use std::collections::BTreeMap;
+use std::net::SocketAddr;
 
 use crate::config::{Autopilot, Config, TrafficConfig};
 use crate::geo::LocalFrame;
@@ -63,20 +80,14 @@ use crate::link::{Identity, MavHeader, MavMessage};
 use crate::model::{Point, State, Vector};
 
 pub use autopilot::{AutopilotStatus, TrafficSystem, detect_flavour, is_aircraft};
+pub use clock::{CLOCK_RESET_BACKWARDS_MS, LATE_DATAGRAM_MAX_MS, MAX_CLOCK_STEP_MS};
+pub use missions::{MissionLimits, TrafficMissionStats, TrafficMissions};
 pub use snapshot::{Snapshot, ThreatInfo, route_from};
 
+use clock::VehicleClock;
 use plausibility::{RejectCounts, RejectLog, Rejection};
-use traffic::{TrackId, Traffic};
+use traffic::{JumpSeries, TrackId, Traffic};
 
-/// The vehicle clock going back by more than this is a reboot, ms; less is
-/// a reordered or repeated message.
-pub const CLOCK_RESET_BACKWARDS_MS: u64 = 1_000;
-/// The vehicle clock going back by more than [`CLOCK_RESET_BACKWARDS_MS`]
-/// but at most this may also be one datagram that took long (a telemetry
-/// radio retrying, a router's queue): such a step is believed to be a
-/// reboot only when the next message on the autopilot's clock agrees, ms.
-/// Further back is a reboot at once: no datagram is that late on a live link.
-pub const LATE_DATAGRAM_MAX_MS: u64 = 10_000;
 /// Below this speed the velocity says nothing about the course, m/s.
 pub const MIN_COURSE_SPEED_MPS: f64 = 1.0;
 /// An `ATTITUDE` yaw older than this is no heading fallback, ms.
@@ -88,7 +99,9 @@ pub const GEOID_MARGIN_M: f64 = 110.0;
 /// Intruders are predicted at no less than this speed (the predictor needs a
 /// positive one; a hovering aircraft becomes a slow one), m/s.
 pub const MIN_OBSERVED_SPEED_MPS: f64 = 0.5;
-/// Most MAVLink traffic systems followed at once.
+/// Most MAVLink traffic systems followed at once (a heartbeat of another
+/// is refused as [`Rejection::Capacity`] until one falls silent for
+/// `traffic.track_timeout_s`).
 pub const MAX_TRAFFIC_SYSTEMS: usize = 32;
 /// The own aircraft has reached a mission item within this distance, m.
 pub const ARRIVAL_RADIUS_M: f64 = crate::sim::ARRIVAL_RADIUS_M;
@@ -193,7 +206,8 @@ pub struct Applied {
     pub vehicle_time: Option<u64>,
     /// A new own position at this `time_boot_ms`.
     pub own_position: Option<u64>,
-    /// The vehicle clock went backwards: the autopilot rebooted.
+    /// The vehicle clock went backwards, confirmed by a second message: the
+    /// autopilot rebooted.
     pub clock_reset: bool,
     /// A heartbeat from the autopilot.
     pub autopilot_heartbeat: bool,
@@ -225,6 +239,15 @@ pub struct WorldCounters {
     pub own_echoes: u64,
     /// Vehicle clock resets (autopilot reboots).
     pub clock_resets: u64,
+    /// Confirmed forward jumps of the vehicle clock (the autopilot silent
+    /// for longer than [`MAX_CLOCK_STEP_MS`]).
+    pub clock_resumes: u64,
+    /// Changes of the autopilot's mode, armed state or type taken (each
+    /// shown by two heartbeats in a row).
+    pub autopilot_changes: u64,
+    /// Autopilot heartbeats that showed a change no next heartbeat
+    /// confirmed, ignored.
+    pub lone_heartbeats: u64,
     /// Tracks dropped for age.
     pub expired_tracks: u64,
     /// Most tracks held at once.
@@ -241,7 +264,11 @@ pub struct World {
     own: Option<OwnState>,
     attitude: Option<(f64, u64)>,
     autopilot: Option<AutopilotStatus>,
-    vehicle_ms: Option<u64>,
+    /// A heartbeat that differs from `autopilot`, waiting for the next to
+    /// confirm it.
+    autopilot_pending: Option<AutopilotStatus>,
+    lone_logged_ms: Option<u64>,
+    clock: VehicleClock,
     mission: Option<Mission>,
     mission_current: Option<(u16, MissionState)>,
     progress: Option<u16>,
@@ -251,10 +278,7 @@ pub struct World {
     rejects: RejectLog,
     counters: WorldCounters,
     /// Own positions refused in a row as jumps.
-    own_jump_strikes: u32,
-    /// A `time_boot_ms` that went back a little: a reboot if the next
-    /// message on the autopilot's clock agrees.
-    reboot_candidate: Option<u64>,
+    own_jumps: JumpSeries,
 }
 
 impl World {
@@ -266,7 +290,9 @@ impl World {
             own: None,
             attitude: None,
             autopilot: None,
-            vehicle_ms: None,
+            autopilot_pending: None,
+            lone_logged_ms: None,
+            clock: VehicleClock::default(),
             mission: None,
             mission_current: None,
             progress: None,
@@ -275,8 +301,7 @@ impl World {
             systems: BTreeMap::new(),
             rejects: RejectLog::default(),
             counters: WorldCounters::default(),
-            own_jump_strikes: 0,
-            reboot_candidate: None,
+            own_jumps: JumpSeries::default(),
         }
     }
 
@@ -295,9 +320,16 @@ impl World {
         self.own.as_ref()
     }
 
-    /// The autopilot's last heartbeat.
+    /// The autopilot as its heartbeats confirm it: the first heartbeat, then
+    /// each change shown by two in a row.
     pub fn autopilot(&self) -> Option<&AutopilotStatus> {
         self.autopilot.as_ref()
+    }
+
+    /// A heartbeat that differs from [`World::autopilot`] and waits for the
+    /// next one to confirm it (a mode change on its way, or a lone forgery).
+    pub fn autopilot_pending(&self) -> Option<&AutopilotStatus> {
+        self.autopilot_pending.as_ref()
     }
 
     /// The flavour in effect (see [`Snapshot::flavour`]).
@@ -309,7 +341,15 @@ impl World {
 
     /// The latest vehicle time heard from the autopilot, ms.
     pub fn vehicle_time_ms(&self) -> Option<u64> {
-        self.vehicle_ms
+        self.clock.now()
+    }
+
+    /// Whether a traffic message from `system_id` that arrived from `from`
+    /// (`None`: not known) may be taken: `traffic.sources` is empty or lists
+    /// the system or the endpoint. The caller checks traffic systems'
+    /// mission messages with it, as [`World::apply_from`] does the rest.
+    pub fn accepts_traffic_from(&self, system_id: u8, from: Option<SocketAddr>) -> bool {
+        self.settings.traffic.accepts(u32::from(system_id), from)
     }
 
     /// The own mission.
@@ -344,11 +384,27 @@ impl World {
         self.progress = None;
     }
 
-    /// Sets the mission of MAVLink traffic system `system_id`.
+    /// Sets the mission of MAVLink traffic system `system_id` (one the world
+    /// follows; for others it is dropped). [`TrafficMissions`] keeps these
+    /// within `traffic.max_mission_items*`.
     pub fn set_system_mission(&mut self, system_id: u8, mission: Mission) {
         if let Some(s) = self.systems.get_mut(&system_id) {
             s.mission = Some(mission);
         }
+    }
+
+    /// Drops the mission of traffic system `system_id`; returns it.
+    pub fn clear_system_mission(&mut self, system_id: u8) -> Option<Mission> {
+        self.systems.get_mut(&system_id)?.mission.take()
+    }
+
+    /// Mission items (home included) held for traffic systems.
+    pub fn system_mission_items(&self) -> usize {
+        self.systems
+            .values()
+            .filter_map(|s| s.mission.as_ref())
+            .map(Mission::len)
+            .sum()
     }
 
     /// While the daemon flies the aircraft the autopilot does not advance
@@ -363,8 +419,22 @@ impl World {
     }
 
     /// Applies one message received at vehicle time `now_ms` (the caller's
-    /// latest vehicle time: traffic reports carry none of their own).
+    /// latest vehicle time: traffic reports carry none of their own), from
+    /// an endpoint not known: [`World::apply_from`] with `None`.
     pub fn apply(&mut self, header: &MavHeader, message: &MavMessage, now_ms: u64) -> Applied {
+        self.apply_from(header, message, now_ms, None)
+    }
+
+    /// Applies one message as [`World::apply`], received from `from` (the
+    /// link's sender address; `None` when not known, as in a replay or on a
+    /// serial link, where only `traffic.sources` system ids can match).
+    pub fn apply_from(
+        &mut self,
+        header: &MavHeader,
+        message: &MavMessage,
+        now_ms: u64,
+        from: Option<SocketAddr>,
+    ) -> Applied {
         self.counters.messages += 1;
         let mut applied = Applied::default();
         let me = self.settings.identity;
@@ -380,9 +450,13 @@ impl World {
         let other_system = u8::try_from(sender)
             .ok()
             .filter(|&s| u32::from(s) != ap_system && s != me.system_id && s != 0);
+        let source_ok = self.settings.traffic.accepts(sender, from);
         let result = match message {
             MavMessage::GLOBAL_POSITION_INT(d) if from_autopilot => {
                 self.own_position(d, &mut applied)
+            }
+            MavMessage::GLOBAL_POSITION_INT(_) if other_system.is_some() && !source_ok => {
+                Err(Rejection::Source)
             }
             MavMessage::GLOBAL_POSITION_INT(d) => match other_system {
                 Some(s) => self
@@ -396,8 +470,8 @@ impl World {
             MavMessage::ATTITUDE(d) if from_autopilot => {
                 let t = u64::from(d.time_boot_ms);
                 plausibility::yaw(d.yaw).and_then(|yaw| {
-                    self.check_clock(t)?;
-                    self.advance_clock(t, &mut applied);
+                    let verdict = self.judge_clock(t)?;
+                    self.commit_clock(t, verdict, &mut applied);
                     self.attitude = Some((yaw, t));
                     Ok(())
                 })
@@ -407,13 +481,13 @@ impl World {
                 applied.autopilot_heartbeat = true;
                 Ok(())
             }
-            MavMessage::HEARTBEAT(d) => {
-                if let Some(s) = other_system {
-                    applied.new_traffic_system =
-                        self.system_heartbeat(s, header.component_id, d, now_ms);
-                }
-                Ok(())
-            }
+            MavMessage::HEARTBEAT(d) => match other_system {
+                Some(_) if is_aircraft(d.mavtype) && !source_ok => Err(Rejection::Source),
+                Some(s) => self
+                    .system_heartbeat(s, header.component_id, d, now_ms)
+                    .map(|new| applied.new_traffic_system = new),
+                None => Ok(()),
+            },
             MavMessage::HOME_POSITION(d) if from_autopilot => {
                 if self.origin.is_none() {
                     self.set_origin(d.latitude, d.longitude, f64::from(d.altitude) / 1000.0)
@@ -426,10 +500,29 @@ impl World {
                 Ok(())
             }
             MavMessage::MISSION_CURRENT(d) => {
-                if let Some(sys) = other_system.and_then(|s| self.systems.get_mut(&s)) {
-                    sys.current_seq = Some(d.seq);
+                match other_system.and_then(|s| self.systems.get_mut(&s)) {
+                    Some(_) if !source_ok => Err(Rejection::Source),
+                    Some(sys) => {
+                        sys.current_seq = Some(d.seq);
+                        Ok(())
+                    }
+                    None => Ok(()),
                 }
-                Ok(())
+            }
+            #[allow(deprecated)] // MISSION_ITEM: the legacy form is still spoken
+            MavMessage::MISSION_COUNT(_)
+            | MavMessage::MISSION_ITEM_INT(_)
+            | MavMessage::MISSION_ITEM(_)
+                if !source_ok && other_system.is_some_and(|s| self.systems.contains_key(&s)) =>
+            {
+                // A followed system's mission from a sender it is not:
+                // [`TrafficMissions`] ignores it too.
+                Err(Rejection::Source)
+            }
+            MavMessage::ADSB_VEHICLE(_) | MavMessage::UTM_GLOBAL_POSITION(_)
+                if !source_ok && !from_autopilot =>
+            {
+                Err(Rejection::Source)
             }
             MavMessage::ADSB_VEHICLE(d) => self.adsb(d, now_ms).map(|track| applied.track = track),
             MavMessage::UTM_GLOBAL_POSITION(d) => self
@@ -443,7 +536,7 @@ impl World {
         };
         if let Err(reason) = result {
             let what = message_name(message);
-            let at = self.vehicle_ms.unwrap_or(now_ms);
+            let at = self.clock.now().unwrap_or(now_ms);
             self.rejects.reject(
                 reason,
                 format_args!("{what} from {sender}/{}", header.component_id),

@@ -42,9 +42,17 @@
 //! at any simulator speed-up); positions are degrees and metres as the items
 //! carry them.
 //!
+//! A client may be capped ([`MissionClient::set_max_items`]): a vehicle that
+//! says it has more items is asked for the first ones only and the download
+//! is ended with `MAV_MISSION_OPERATION_CANCELLED` (the mission's
+//! [`Mission::count`] still says how many there are). The client keeps no
+//! copy of what it downloaded, only its length and a digest to tell it
+//! again: the mission is the caller's.
+//!
 //! Limitations: the mission type is `MAV_MISSION_TYPE_MISSION` only (no
 //! fences or rally points); one download at a time per vehicle; partial
-//! downloads (`MISSION_REQUEST_PARTIAL_LIST`) are not used.
+//! downloads (`MISSION_REQUEST_PARTIAL_LIST`) are not used, so a capped
+//! download holds the first items, not those around the active one.
 
 // The legacy MISSION_REQUEST / MISSION_ITEM fallbacks are deprecated in
 // MAVLink, and supporting autopilots that still need them is their purpose.
@@ -222,6 +230,60 @@ impl Mission {
             .iter()
             .filter(move |i| i.seq >= seq && i.global_position().is_some())
     }
+
+    /// Items held, home included.
+    pub fn len(&self) -> usize {
+        self.items.len() + usize::from(self.home.is_some())
+    }
+
+    /// Fewer items held than the vehicle has (a capped download).
+    pub fn is_partial(&self) -> bool {
+        self.len() < usize::from(self.count)
+    }
+
+    /// A digest of everything in the mission, to tell whether a download
+    /// brought the same one back without keeping a copy.
+    fn digest(&self) -> u64 {
+        use std::hash::{Hash, Hasher};
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        self.count.hash(&mut h);
+        self.opaque_id.hash(&mut h);
+        for (i, item) in self.home.iter().chain(&self.items).enumerate() {
+            (i, item.seq, item.command as u32, item.frame as u32).hash(&mut h);
+            for x in [item.lat_deg, item.lon_deg, item.alt_m] {
+                x.to_bits().hash(&mut h);
+            }
+            for p in item.params {
+                p.to_bits().hash(&mut h);
+            }
+            (item.current, item.autocontinue).hash(&mut h);
+        }
+        self.home.is_some().hash(&mut h);
+        h.finish()
+    }
+}
+
+/// What a client remembers of the mission it downloaded last.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct HeldMission {
+    /// `MISSION_COUNT.count`: items on the vehicle, home included.
+    pub count: u16,
+    /// Items downloaded, home included (fewer than `count` when capped).
+    pub items: usize,
+    /// Item 0 was the vehicle's home.
+    pub home: bool,
+    digest: u64,
+}
+
+impl HeldMission {
+    fn of(mission: &Mission) -> Self {
+        Self {
+            count: mission.count,
+            items: mission.len(),
+            home: mission.home.is_some(),
+            digest: mission.digest(),
+        }
+    }
 }
 
 /// How the client talks to one vehicle.
@@ -327,7 +389,7 @@ pub struct MissionClient {
     opaque_id: u32,
     items: Vec<MissionItem>,
     home: Option<MissionItem>,
-    mission: Option<Mission>,
+    held: Option<HeldMission>,
     /// `MISSION_CURRENT.mission_id` first seen with the held mission.
     baseline_id: Option<u32>,
     /// The signal that started the download in progress.
@@ -335,6 +397,10 @@ pub struct MissionClient {
     distrusted: Vec<Signal>,
     restart_at: Option<u64>,
     stats: MissionStats,
+    /// Most items downloaded from a longer mission.
+    max_items: u16,
+    /// Items the download in progress fetches (at most `max_items`).
+    fetch: u16,
 }
 
 impl MissionClient {
@@ -353,13 +419,52 @@ impl MissionClient {
             opaque_id: 0,
             items: Vec::new(),
             home: None,
-            mission: None,
+            held: None,
             baseline_id: None,
             trigger: None,
             distrusted: Vec::new(),
             restart_at: None,
             stats: MissionStats::default(),
+            max_items: u16::MAX,
+            fetch: 0,
         }
+    }
+
+    /// Downloads at most `max_items` items (home included) of a longer
+    /// mission: its first ones. Applies to the next `MISSION_COUNT`.
+    pub fn set_max_items(&mut self, max_items: u16) {
+        self.max_items = max_items.max(1);
+    }
+
+    /// The items the download in progress fetches, once the vehicle has
+    /// said how many it has.
+    pub fn download_target(&self) -> Option<u16> {
+        matches!(self.phase, Phase::Items { .. }).then_some(self.fetch)
+    }
+
+    /// Fetches at most `items` in the download in progress (the caller's
+    /// room for it); with no room at all, see [`MissionClient::abandon`].
+    pub fn limit_download(&mut self, items: u16) {
+        if let Phase::Items { next, .. } = self.phase {
+            self.fetch = self.fetch.min(items).max(next.saturating_add(1));
+        }
+    }
+
+    /// Gives the download in progress up (no room for it): it starts over
+    /// after [`MissionSettings::retry_after_failure_ms`].
+    pub fn abandon(&mut self, now_ms: u64) -> Vec<MavMessage> {
+        if !matches!(self.phase, Phase::Listing | Phase::Items { .. }) {
+            return Vec::new();
+        }
+        let cancel = matches!(self.phase, Phase::Items { .. })
+            .then(|| self.ack(MavMissionResult::MAV_MISSION_OPERATION_CANCELLED));
+        self.fail(now_ms, "no room for it");
+        cancel.into_iter().collect()
+    }
+
+    /// Items received by the download in progress, home included.
+    pub fn items_pending(&self) -> usize {
+        self.items.len() + usize::from(self.home.is_some())
     }
 
     /// Whether the vehicle keeps home as item 0 (ArduPilot). Applies to the
@@ -378,9 +483,10 @@ impl MissionClient {
         self.phase
     }
 
-    /// The mission held (the last complete download).
-    pub fn mission(&self) -> Option<&Mission> {
-        self.mission.as_ref()
+    /// What the last complete download held (the mission itself went to
+    /// the caller).
+    pub fn held(&self) -> Option<HeldMission> {
+        self.held
     }
 
     /// Counters.
@@ -413,10 +519,11 @@ impl MissionClient {
     pub fn reset(&mut self) {
         let settings = self.settings;
         let (s, c, home) = (self.target_system, self.target_component, self.home_item);
-        let stats = self.stats;
+        let (stats, max_items) = (self.stats, self.max_items);
         *self = Self::new(s, c, settings);
         self.home_item = home;
         self.stats = stats;
+        self.max_items = max_items;
     }
 
     /// The earliest time at which [`MissionClient::on_timeout`] has work.
@@ -480,6 +587,7 @@ impl MissionClient {
         self.phase = Phase::Failed;
         self.failed_at = now_ms;
         self.items.clear();
+        self.home = None;
     }
 
     fn is_from_target(&self, header: &MavHeader) -> bool {
@@ -534,7 +642,7 @@ impl MissionClient {
             }
             MavMessage::MISSION_CURRENT(d) => self.on_current(d, now_ms),
             MavMessage::MISSION_ITEM_REACHED(d) => {
-                if let Some(m) = &self.mission {
+                if let Some(m) = &self.held {
                     if m.count > 0 && d.seq >= m.count {
                         self.changed(Signal::Reached, now_ms, 0);
                     }
@@ -556,7 +664,7 @@ impl MissionClient {
                 );
             }
             Phase::Done => {
-                let held = self.mission.as_ref().map(|m| m.count);
+                let held = self.held.map(|m| m.count);
                 if held == Some(count) || self.distrusted.contains(&Signal::Count) {
                     return;
                 }
@@ -583,6 +691,14 @@ impl MissionClient {
             self.finish(0, out);
             return;
         }
+        self.fetch = count.min(self.max_items);
+        if self.fetch < count {
+            info!(
+                system = self.target_system,
+                "mission: the vehicle has {count} items; downloading the first {}",
+                self.fetch
+            );
+        }
         self.phase = Phase::Items { count, next: 0 };
         out.send.push(self.request_item(0));
     }
@@ -608,6 +724,12 @@ impl MissionClient {
             out.send
                 .push(self.ack(MavMissionResult::MAV_MISSION_ACCEPTED));
             self.finish(count, out);
+        } else if next >= self.fetch {
+            // Capped: end the vehicle's transfer as MAVLink says a
+            // cancelled download ends.
+            out.send
+                .push(self.ack(MavMissionResult::MAV_MISSION_OPERATION_CANCELLED));
+            self.finish(count, out);
         } else {
             self.phase = Phase::Items { count, next };
             out.send.push(self.request_item(next));
@@ -615,14 +737,17 @@ impl MissionClient {
     }
 
     fn finish(&mut self, count: u16, out: &mut MissionOutput) {
+        let mut items = std::mem::take(&mut self.items);
+        items.shrink_to_fit();
         let mission = Mission {
             home: self.home.take(),
-            items: std::mem::take(&mut self.items),
+            items,
             count,
             opaque_id: self.opaque_id,
         };
+        let held = HeldMission::of(&mission);
         if let Some(signal) = self.trigger.take() {
-            if self.mission.as_ref() == Some(&mission) && !self.distrusted.contains(&signal) {
+            if self.held == Some(held) && !self.distrusted.contains(&signal) {
                 // The vehicle said "changed" and gave the same mission back.
                 warn!(
                     system = self.target_system,
@@ -642,7 +767,7 @@ impl MissionClient {
         self.stats.downloads += 1;
         self.phase = Phase::Done;
         self.baseline_id = None;
-        self.mission = Some(mission.clone());
+        self.held = Some(held);
         out.completed = Some(mission);
     }
 
@@ -669,8 +794,8 @@ impl MissionClient {
         if !matches!(self.phase, Phase::Done) {
             return;
         }
-        let Some(m) = &self.mission else { return };
-        let home = u16::from(m.home.is_some());
+        let Some(m) = self.held else { return };
+        let home = u16::from(m.home);
         let waypoints = m.count.saturating_sub(home);
         if d.mission_id != 0 {
             match self.baseline_id {

@@ -10,50 +10,43 @@ use crate::geo::{Geodetic, LocalFrame};
 use crate::link::dialect::{GLOBAL_POSITION_INT_DATA, HEARTBEAT_DATA};
 use crate::model::{Point, Vector};
 
-use super::autopilot::{TrafficSystem, is_aircraft, status_of};
-use super::plausibility::{Rejection, heading_cdeg, latitude, longitude};
-use super::traffic::{JUMP_SLACK_M, JUMP_STRIKES};
+use super::autopilot::{AutopilotStatus, TrafficSystem, is_aircraft, status_of};
+use super::clock::ClockVerdict;
+use super::plausibility::{REJECT_LOG_INTERVAL_MS, Rejection, heading_cdeg, latitude, longitude};
+use super::traffic::JUMP_SLACK_M;
 use super::{
     ATTITUDE_MAX_AGE_MS, Applied, CLOCK_RESET_BACKWARDS_MS, HDG_UNKNOWN, HeadingSource,
-    LATE_DATAGRAM_MAX_MS, MAX_TRAFFIC_SYSTEMS, MIN_COURSE_SPEED_MPS, OwnState, World,
+    MAX_TRAFFIC_SYSTEMS, MIN_COURSE_SPEED_MPS, OwnState, World,
 };
 
 impl World {
-    /// Refuses a message on the autopilot's clock that is a little behind
-    /// it (see [`LATE_DATAGRAM_MAX_MS`]) unless the one before was too: one
-    /// late datagram must not reset the world (and drop every track), two
-    /// in a row that agree are a reboot.
-    pub(super) fn check_clock(&mut self, t: u64) -> Result<(), Rejection> {
-        let Some(last) = self.vehicle_ms else {
-            return Ok(());
-        };
-        let back = last.saturating_sub(t);
-        if back <= CLOCK_RESET_BACKWARDS_MS || back > LATE_DATAGRAM_MAX_MS {
-            self.reboot_candidate = None;
-            return Ok(());
-        }
-        match self.reboot_candidate {
-            Some(c) if t >= c && t - c <= LATE_DATAGRAM_MAX_MS => {
-                self.reboot_candidate = None;
-                Ok(())
-            }
-            _ => {
-                self.reboot_candidate = Some(t);
-                Err(Rejection::OutOfOrder)
-            }
+    /// Judges the time of a message on the autopilot's clock (see
+    /// [`super::clock`]): a jump not yet confirmed is refused, and so is a
+    /// late datagram.
+    pub(super) fn judge_clock(&mut self, t: u64) -> Result<ClockVerdict, Rejection> {
+        match self.clock.judge(t) {
+            ClockVerdict::Jump => Err(Rejection::ClockJump),
+            ClockVerdict::Late => Err(Rejection::OutOfOrder),
+            verdict => Ok(verdict),
         }
     }
 
-    /// Moves the vehicle clock; a big step back is a reboot.
-    pub(super) fn advance_clock(&mut self, t: u64, applied: &mut Applied) {
-        match self.vehicle_ms {
-            Some(last) if t + CLOCK_RESET_BACKWARDS_MS < last => {
+    /// Moves the vehicle clock for a message taken at `t`; a confirmed
+    /// reboot starts the world over.
+    pub(super) fn commit_clock(&mut self, t: u64, verdict: ClockVerdict, applied: &mut Applied) {
+        if !self.clock.commit(t, verdict) {
+            return;
+        }
+        applied.vehicle_time = Some(t);
+        match verdict {
+            ClockVerdict::Rebooted { from_ms } => {
                 warn!(
-                    "world: the vehicle clock went back from {last} ms to {t} ms: the autopilot rebooted; starting over"
+                    "world: the vehicle clock went back from {from_ms} ms to {t} ms and the next message agrees: the autopilot rebooted; starting over"
                 );
                 self.counters.clock_resets += 1;
                 self.traffic.clear();
                 self.own = None;
+                self.own_jumps.clear();
                 self.attitude = None;
                 self.progress = None;
                 for s in self.systems.values_mut() {
@@ -62,15 +55,17 @@ impl World {
                 if let Some(a) = &mut self.autopilot {
                     a.heard_ms = t;
                 }
-                self.vehicle_ms = Some(t);
+                self.autopilot_pending = None;
                 applied.clock_reset = true;
-                applied.vehicle_time = Some(t);
             }
-            Some(last) if t <= last => {}
-            _ => {
-                self.vehicle_ms = Some(t);
-                applied.vehicle_time = Some(t);
+            ClockVerdict::Resumed { from_ms } => {
+                self.counters.clock_resumes += 1;
+                info!(
+                    "world: the vehicle clock jumped from {from_ms} ms to {t} ms and the next message agrees: the autopilot was silent for {:.1} s",
+                    t.saturating_sub(from_ms) as f64 / 1000.0
+                );
             }
+            _ => {}
         }
     }
 
@@ -110,7 +105,6 @@ impl World {
                 return Err(Rejection::OutOfOrder);
             }
         }
-        self.check_clock(t)?;
         let lat = latitude(d.lat)?;
         let lon = longitude(d.lon)?;
         if d.lat == 0 && d.lon == 0 {
@@ -121,16 +115,28 @@ impl World {
         if speed > self.settings.traffic.speed_ceiling_mps {
             return Err(Rejection::Speed);
         }
+        let verdict = self.judge_clock(t)?;
+        let confirmed_jump = matches!(
+            verdict,
+            ClockVerdict::Rebooted { .. } | ClockVerdict::Resumed { .. }
+        );
+        if confirmed_jump {
+            // Two messages agree on the new clock: it holds whatever this
+            // position turns out to be (a reboot forgets the old one).
+            self.commit_clock(t, verdict, applied);
+        }
         let alt_m = f64::from(d.alt) / 1000.0;
         let checked = match &self.origin {
             Some(frame) => {
                 let position = frame.to_local(lat, lon).map_err(|_| Rejection::Latitude)?;
-                self.check_own_jump(t, position)?;
+                self.check_own_jump(t, position, velocity)?;
                 Some(position)
             }
             None => None,
         };
-        self.advance_clock(t, applied);
+        if !confirmed_jump {
+            self.commit_clock(t, verdict, applied);
+        }
         let position = match checked {
             Some(position) => position,
             None => {
@@ -187,38 +193,79 @@ impl World {
         Ok(())
     }
 
-    /// Refuses an own position further from the last one than the speed
-    /// ceiling allows, unless [`JUMP_STRIKES`] in a row have been refused:
-    /// then the autopilot has really moved its estimate (an EKF reset after
-    /// a GNSS glitch) and we follow it, as it does.
-    fn check_own_jump(&mut self, t: u64, position: Point) -> Result<(), Rejection> {
+    /// Refuses an own position further from the last one (dead-reckoned)
+    /// than the speed ceiling allows in the time the autopilot's clock says
+    /// has passed. That time is bounded: one message moves the clock by at
+    /// most [`MAX_CLOCK_STEP_MS`](super::MAX_CLOCK_STEP_MS), so one message
+    /// moves the own position by at most the ceiling times that plus
+    /// [`JUMP_SLACK_M`]. After [`JUMP_STRIKES`](super::traffic::JUMP_STRIKES)
+    /// refusals in a row that agree with one another (each where the one
+    /// before, flown on, would be) the autopilot has really moved its
+    /// estimate (an EKF reset after a GNSS glitch) and we follow it, as it
+    /// does; refusals scattered about are no such series.
+    fn check_own_jump(&mut self, t: u64, position: Point, velocity: Vector) -> Result<(), Rejection> {
         let Some(own) = &self.own else {
             return Ok(());
         };
-        // A reboot (the clock going back) starts the own state over.
-        if t + CLOCK_RESET_BACKWARDS_MS < own.time_ms {
-            return Ok(());
-        }
+        let ceiling = self.settings.traffic.speed_ceiling_mps;
         let dt = t.saturating_sub(own.time_ms) as f64 / 1000.0;
         let expected = own.position + own.velocity * dt;
         let moved = (position - expected).norm();
-        if moved <= self.settings.traffic.speed_ceiling_mps * dt + JUMP_SLACK_M {
-            self.own_jump_strikes = 0;
+        if moved <= ceiling * dt + JUMP_SLACK_M {
+            self.own_jumps.clear();
             return Ok(());
         }
-        self.own_jump_strikes += 1;
-        if self.own_jump_strikes >= JUMP_STRIKES {
+        if self.own_jumps.strike(position, Some(velocity), t, ceiling) {
             warn!(
                 "world: the autopilot's position moved {moved:.0} m in {dt:.1} s and stays there: following it"
             );
-            self.own_jump_strikes = 0;
             return Ok(());
         }
         Err(Rejection::Jump)
     }
 
+    /// A heartbeat of the autopilot. The first one is believed; after it a
+    /// change of mode, armed state or type is believed only when the next
+    /// heartbeat shows the same: a lone heartbeat that differs changes
+    /// nothing (and is counted). At the autopilot's 1 Hz heartbeat (MAVLink's
+    /// convention; ArduPilot and PX4 both) a pilot's mode change is seen one
+    /// heartbeat later than before, 1 to 2 s after it; while a change waits
+    /// for its confirmation, [`World::autopilot_pending`] shows it.
     pub(super) fn autopilot_heartbeat(&mut self, d: &HEARTBEAT_DATA, now_ms: u64) {
         let status = status_of(d, now_ms);
+        let Some(confirmed) = self.autopilot else {
+            self.take_autopilot(status);
+            return;
+        };
+        if same_state(&confirmed, &status) {
+            if let Some(lone) = self.autopilot_pending.take() {
+                self.lone_heartbeat(&lone, now_ms);
+            }
+            self.autopilot = Some(status);
+            return;
+        }
+        match self.autopilot_pending {
+            Some(pending) if same_state(&pending, &status) => {
+                info!(
+                    "world: the autopilot's heartbeat shows custom_mode {} ({}) twice in a row (was {} ({})): taken",
+                    status.custom_mode,
+                    armed_name(status.armed),
+                    confirmed.custom_mode,
+                    armed_name(confirmed.armed)
+                );
+                self.autopilot_pending = None;
+                self.counters.autopilot_changes += 1;
+                self.take_autopilot(status);
+            }
+            Some(lone) => {
+                self.lone_heartbeat(&lone, now_ms);
+                self.autopilot_pending = Some(status);
+            }
+            None => self.autopilot_pending = Some(status),
+        }
+    }
+
+    fn take_autopilot(&mut self, status: AutopilotStatus) {
         if let Some(detected) = status.detected() {
             let changed = self.autopilot.and_then(|a| a.detected()) != Some(detected);
             if changed && detected != self.settings.autopilot {
@@ -232,26 +279,46 @@ impl World {
         self.autopilot = Some(status);
     }
 
-    /// Registers a MAVLink traffic system; returns it when it is new.
+    /// A heartbeat that no later one confirmed: counted, and logged at most
+    /// once per [`REJECT_LOG_INTERVAL_MS`].
+    fn lone_heartbeat(&mut self, lone: &AutopilotStatus, now_ms: u64) {
+        self.counters.lone_heartbeats += 1;
+        let due = self
+            .lone_logged_ms
+            .is_none_or(|t| now_ms < t || now_ms - t >= REJECT_LOG_INTERVAL_MS);
+        if due {
+            self.lone_logged_ms = Some(now_ms);
+            warn!(
+                "world: one autopilot heartbeat showed custom_mode {} ({}) and the next did not: ignored ({} such in all)",
+                lone.custom_mode,
+                armed_name(lone.armed),
+                self.counters.lone_heartbeats
+            );
+        }
+    }
+
+    /// Registers a MAVLink traffic system; returns it when it is new. The
+    /// table holds [`MAX_TRAFFIC_SYSTEMS`]: a new system beyond is refused
+    /// until one of them falls silent.
     pub(super) fn system_heartbeat(
         &mut self,
         system: u8,
         component: u8,
         d: &HEARTBEAT_DATA,
         now_ms: u64,
-    ) -> Option<(u8, u8)> {
+    ) -> Result<Option<(u8, u8)>, Rejection> {
         if !is_aircraft(d.mavtype) {
-            return None;
+            return Ok(None);
         }
         let status = status_of(d, now_ms);
         if let Some(s) = self.systems.get_mut(&system) {
             if s.component_id == component {
                 s.status = status;
             }
-            return None;
+            return Ok(None);
         }
         if self.systems.len() >= MAX_TRAFFIC_SYSTEMS {
-            return None;
+            return Err(Rejection::Capacity);
         }
         info!(
             "world: traffic system {system}/{component} ({:?}) heard",
@@ -266,7 +333,7 @@ impl World {
                 current_seq: None,
             },
         );
-        Some((system, component))
+        Ok(Some((system, component)))
     }
 
     /// The active own mission item: the autopilot's, or ours when we fly.
@@ -307,4 +374,16 @@ impl World {
             }
         }
     }
+}
+
+/// Two heartbeats show the same state: mode, armed, type and firmware.
+fn same_state(a: &AutopilotStatus, b: &AutopilotStatus) -> bool {
+    a.custom_mode == b.custom_mode
+        && a.armed == b.armed
+        && a.mavtype == b.mavtype
+        && a.autopilot == b.autopilot
+}
+
+fn armed_name(armed: bool) -> &'static str {
+    if armed { "armed" } else { "disarmed" }
 }

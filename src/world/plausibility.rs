@@ -10,11 +10,12 @@
 //!
 //! | message | refused for |
 //! | --- | --- |
-//! | own `GLOBAL_POSITION_INT` | lat/lon out of range or `0, 0`, speed above the ceiling, a jump, the same or an older `time_boot_ms` (a late one is refused unless the next confirms a reboot); an `hdg` above 35999 other than `UINT16_MAX` costs the heading only |
-//! | own `ATTITUDE` | a NaN, infinite or out-of-range yaw; a `time_boot_ms` a little behind (as above) |
-//! | `ADSB_VEHICLE` | ICAO 0 (in its 24 bits), no valid position, lat/lon out of range, `tslc` beyond the track timeout, speed above the ceiling, heading above 359.99 deg, a jump, a repeat or an older report of its track |
-//! | `UTM_GLOBAL_POSITION` | no position, lat/lon out of range, speed above the ceiling, a jump, a repeat or an older report; a bad next waypoint costs the intent only |
-//! | another system's `GLOBAL_POSITION_INT` | lat/lon, speed, `hdg` as above, a jump, a repeat or an older report |
+//! | own `GLOBAL_POSITION_INT` | lat/lon out of range or `0, 0`, speed above the ceiling, a jump, the same or an older `time_boot_ms`, a late one, a clock jump not yet confirmed (see [`super::clock`]); an `hdg` above 35999 other than `UINT16_MAX` costs the heading only |
+//! | own `ATTITUDE` | a NaN, infinite or out-of-range yaw; a late `time_boot_ms` or a clock jump (as above) |
+//! | `ADSB_VEHICLE` | a sender not in `traffic.sources`, ICAO 0 (in its 24 bits), no valid position, lat/lon out of range, `tslc` beyond the track timeout, speed above the ceiling, heading above 359.99 deg, a jump, a repeat or an older report of its track |
+//! | `UTM_GLOBAL_POSITION` | a sender not in `traffic.sources` (the autopilot's own broadcast excepted), no position, lat/lon out of range, speed above the ceiling, a jump, a repeat or an older report; a bad next waypoint costs the intent only |
+//! | another system's `GLOBAL_POSITION_INT` | a sender not in `traffic.sources`, lat/lon, speed, `hdg` as above, a jump, a repeat or an older report |
+//! | another system's `HEARTBEAT`, `MISSION_CURRENT` | a sender not in `traffic.sources`; a new aircraft when [`MAX_TRAFFIC_SYSTEMS`](super::MAX_TRAFFIC_SYSTEMS) are followed |
 //!
 //! Units: vehicle-clock milliseconds for the rate limit.
 
@@ -59,27 +60,39 @@ pub enum Rejection {
     NoFix,
     /// Traffic heard before the local frame exists (no own position yet).
     NoOrigin,
-    /// A report older than the last one of its kind: an own position or
-    /// attitude with an earlier `time_boot_ms` (up to
-    /// [`CLOCK_RESET_BACKWARDS_MS`](super::CLOCK_RESET_BACKWARDS_MS) behind,
-    /// or up to [`LATE_DATAGRAM_MAX_MS`](super::LATE_DATAGRAM_MAX_MS) behind
-    /// when the next message does not confirm a reboot), or a traffic report
-    /// older than the last one
-    /// its track had from the same source (a reordered datagram, an ADS-B
-    /// report whose `tslc` says it is staler than what we hold).
+    /// A report older than the last one of its kind: an own position with
+    /// an earlier `time_boot_ms` (up to
+    /// [`CLOCK_RESET_BACKWARDS_MS`](super::CLOCK_RESET_BACKWARDS_MS) behind
+    /// the last one), an own position or attitude late by up to
+    /// [`LATE_DATAGRAM_MAX_MS`](super::LATE_DATAGRAM_MAX_MS) on the clock,
+    /// or a traffic report older than the last one its track had from the
+    /// same source (a reordered datagram, an ADS-B report whose `tslc` says
+    /// it is staler than what we hold).
     OutOfOrder,
-    /// The track table is full and the report is further than every track.
+    /// The track table is full and the report is further than every track,
+    /// or a new MAVLink traffic system when
+    /// [`MAX_TRAFFIC_SYSTEMS`](super::MAX_TRAFFIC_SYSTEMS) are followed.
     Capacity,
     /// The same report again: an own position with the last one's
     /// `time_boot_ms`, or a traffic report identical to the last one its
     /// track had from the same source at the same time (a duplicated
     /// datagram, a router loop).
     Duplicate,
+    /// An own position or attitude whose `time_boot_ms` jumps: more than
+    /// [`LATE_DATAGRAM_MAX_MS`](super::LATE_DATAGRAM_MAX_MS) behind the
+    /// vehicle clock or more than
+    /// [`MAX_CLOCK_STEP_MS`](super::MAX_CLOCK_STEP_MS) ahead of it, not (yet)
+    /// confirmed by the next message (see [`super::clock`]). The world keeps
+    /// its clock.
+    ClockJump,
+    /// A traffic message from a sender whose system id and endpoint are not
+    /// in `traffic.sources`.
+    Source,
 }
 
 impl Rejection {
     /// Every reason, in the order of [`RejectCounts`].
-    pub const ALL: [Rejection; 14] = [
+    pub const ALL: [Rejection; 16] = [
         Rejection::NonFinite,
         Rejection::Latitude,
         Rejection::Longitude,
@@ -94,6 +107,8 @@ impl Rejection {
         Rejection::OutOfOrder,
         Rejection::Capacity,
         Rejection::Duplicate,
+        Rejection::ClockJump,
+        Rejection::Source,
     ];
 
     /// A short name for logs.
@@ -113,6 +128,8 @@ impl Rejection {
             Rejection::OutOfOrder => "older than the last one",
             Rejection::Capacity => "track table full",
             Rejection::Duplicate => "a repeat of the last report",
+            Rejection::ClockJump => "vehicle clock jump not confirmed",
+            Rejection::Source => "sender not in traffic.sources",
         }
     }
 
@@ -161,6 +178,10 @@ pub struct RejectCounts {
     pub capacity: u64,
     /// [`Rejection::Duplicate`].
     pub duplicate: u64,
+    /// [`Rejection::ClockJump`].
+    pub clock_jump: u64,
+    /// [`Rejection::Source`].
+    pub source: u64,
 }
 
 impl RejectCounts {
@@ -181,6 +202,8 @@ impl RejectCounts {
             Rejection::OutOfOrder => self.out_of_order,
             Rejection::Capacity => self.capacity,
             Rejection::Duplicate => self.duplicate,
+            Rejection::ClockJump => self.clock_jump,
+            Rejection::Source => self.source,
         }
     }
 
@@ -200,6 +223,8 @@ impl RejectCounts {
             Rejection::OutOfOrder => &mut self.out_of_order,
             Rejection::Capacity => &mut self.capacity,
             Rejection::Duplicate => &mut self.duplicate,
+            Rejection::ClockJump => &mut self.clock_jump,
+            Rejection::Source => &mut self.source,
         }
     }
 

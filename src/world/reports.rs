@@ -164,7 +164,7 @@ impl World {
                     Err(Rejection::NoPosition) => None,
                     Err(r) => {
                         // A bad intent does not spoil a good position.
-                        let at = self.vehicle_ms.unwrap_or(now_ms);
+                        let at = self.clock.now().unwrap_or(now_ms);
                         self.reject_field(r, "UTM_GLOBAL_POSITION next waypoint", at, applied);
                         None
                     }

@@ -46,13 +46,61 @@ pub const FUSION_SPEED_MPS: f64 = 3.0;
 /// jump, m (ADS-B positions are good to tens of metres; fused sources differ
 /// in latency).
 pub const JUMP_SLACK_M: f64 = 150.0;
-/// Consecutive jumps after which the new position is believed: the track
-/// itself was wrong.
+/// Consecutive jumps that agree with one another after which the new
+/// position is believed: the track itself was wrong.
 pub const JUMP_STRIKES: u32 = 3;
 /// Most tracks held at once; beyond it the furthest one makes room.
 pub const MAX_TRACKS: usize = 1024;
 /// A course is derived from two positions at least this far apart, m.
 const MIN_COURSE_BASELINE_M: f64 = 5.0;
+
+/// Positions refused in a row as jumps, counted as strikes against what is
+/// held only while they agree with one another: each within reach (the
+/// speed ceiling times the time between them, plus [`JUMP_SLACK_M`]) of the
+/// one before, flown on at its velocity. A series of [`JUMP_STRIKES`] says
+/// the held position is the wrong one; positions scattered about (forged
+/// ones, noise) start the series over and never get there.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct JumpSeries {
+    last: Option<(Point, Option<Vector>, u64)>,
+    strikes: u32,
+}
+
+impl JumpSeries {
+    /// Forget the series (a position was taken).
+    pub fn clear(&mut self) {
+        *self = Self::default();
+    }
+
+    /// Refused positions in the series so far.
+    pub fn strikes(&self) -> u32 {
+        self.strikes
+    }
+
+    /// One more position refused as a jump, at `time_ms` with `velocity`;
+    /// true when it makes [`JUMP_STRIKES`] that agree (the series then
+    /// starts over).
+    pub fn strike(
+        &mut self,
+        position: Point,
+        velocity: Option<Vector>,
+        time_ms: u64,
+        ceiling: f64,
+    ) -> bool {
+        let agrees = self.last.is_some_and(|(p, v, t)| {
+            let dt = (time_ms as f64 - t as f64) / 1000.0;
+            let expected = v.map_or(p, |v| p + v * dt);
+            (position - expected).norm() <= ceiling * dt.abs() + JUMP_SLACK_M
+        });
+        self.strikes = if agrees { self.strikes + 1 } else { 1 };
+        if self.strikes >= JUMP_STRIKES {
+            self.clear();
+            return true;
+        }
+        self.last = Some((position, velocity, time_ms));
+        false
+    }
+}
 
 /// A track's identity in the table (stable for the track's life).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize)]
@@ -165,7 +213,7 @@ pub struct Track {
     pub callsign: Option<String>,
     /// Reports absorbed.
     pub reports: u64,
-    jump_strikes: u32,
+    jumps: JumpSeries,
     /// The last report taken from each source, to tell repeats and
     /// reordered reports from news.
     last: [Option<LastReport>; 3],
@@ -375,14 +423,16 @@ impl Traffic {
         let dt = (report.time_ms as f64 - track.time_ms as f64).abs() / 1000.0;
         let moved = (report.position - track.position_at(report.time_ms)).norm();
         if moved <= ceiling * dt + JUMP_SLACK_M {
-            track.jump_strikes = 0;
+            track.jumps.clear();
             return Ok(());
         }
-        track.jump_strikes += 1;
-        if track.jump_strikes >= JUMP_STRIKES {
+        let v = velocity(report.speed, report.course);
+        if track
+            .jumps
+            .strike(report.position, v, report.time_ms, ceiling)
+        {
             // Several reports agree and the track does not: the track was
             // the bad one. Start it again from the report.
-            track.jump_strikes = 0;
             track.speed = None;
             track.course = None;
             return Ok(());
@@ -448,7 +498,7 @@ impl Traffic {
                 next_waypoint: None,
                 callsign: None,
                 reports: 0,
-                jump_strikes: 0,
+                jumps: JumpSeries::default(),
                 last: [None; 3],
             },
         );
