@@ -730,39 +730,51 @@ fn unknown_heading_falls_back_to_velocity_then_attitude() {
 }
 
 #[test]
-fn the_vehicle_clock_going_back_is_a_reboot_and_small_steps_back_are_ignored() {
+fn the_vehicle_clock_going_back_is_a_reboot_once_the_next_message_agrees() {
     let mut w = world_at_origin(|_| {});
+    // 59 s of silence: the first message after it is refused, the second
+    // agrees with it and the clock resumes.
+    let r = w.apply(&header(AUTOPILOT), &gpi(60_000, 10.0, 0.0, 8.0, 0.0, 0), 1000);
+    assert_eq!(r.rejected, Some(Rejection::ClockJump));
+    let r = w.apply(&header(AUTOPILOT), &gpi(60_100, 10.8, 0.0, 8.0, 0.0, 0), 1000);
+    assert_eq!(r.own_position, Some(60_100));
     w.apply(
         &header(ADSB_RECEIVER),
         &Adsb::at(0x77, 900.0, 0.0, 0.0, 10.0).message(),
-        1000,
-    );
-    w.apply(
-        &header(AUTOPILOT),
-        &gpi(60_000, 10.0, 0.0, 8.0, 0.0, 0),
-        1000,
+        60_100,
     );
     let r = w.apply(
         &header(AUTOPILOT),
         &gpi(59_900, 9.0, 0.0, 8.0, 0.0, 0),
-        60_000,
+        60_100,
     );
     assert_eq!(r.rejected, Some(Rejection::OutOfOrder));
     assert!(!r.clock_reset);
+    // The autopilot reboots. Until this change one message on the new clock
+    // was a reboot at once; now the next one must agree.
     let r = w.apply(
         &header(AUTOPILOT),
         &gpi(2_000, 10.0, 0.0, 8.0, 0.0, 0),
-        60_000,
+        60_100,
+    );
+    assert_eq!(r.rejected, Some(Rejection::ClockJump));
+    assert!(!r.clock_reset);
+    assert_eq!(w.traffic().len(), 1);
+    let r = w.apply(
+        &header(AUTOPILOT),
+        &gpi(2_100, 10.8, 0.0, 8.0, 0.0, 0),
+        60_100,
     );
     assert!(r.clock_reset);
-    assert_eq!(r.own_position, Some(2_000));
-    assert_eq!(w.vehicle_time_ms(), Some(2_000));
+    assert_eq!(r.own_position, Some(2_100));
+    assert_eq!(w.vehicle_time_ms(), Some(2_100));
     assert_eq!(
         w.traffic().len(),
         0,
         "tracks stamped on the old clock are gone"
     );
     assert_eq!(w.counters().clock_resets, 1);
+    assert_eq!(w.rejected().clock_jump, 2);
 }
 
 #[test]
@@ -793,8 +805,15 @@ fn the_route_starts_at_the_active_item_and_heads_to_the_next() {
     );
     // The last item heads away from the one before it.
     assert!((s.route[1].heading - 90f64.to_radians()).abs() < 1e-3);
-    // While we fly, reaching the active item moves the route on.
+    // While we fly, reaching the active item moves the route on (19 s
+    // later: a clock jump, taken when the next message agrees).
     w.set_tracking_progress(true);
+    let r = w.apply(
+        &header(AUTOPILOT),
+        &gpi(19_900, 990.0, 9.2, 0.0, 8.0, 9000),
+        1000,
+    );
+    assert_eq!(r.rejected, Some(Rejection::ClockJump));
     w.apply(
         &header(AUTOPILOT),
         &gpi(20_000, 990.0, 10.0, 0.0, 8.0, 9000),
@@ -892,6 +911,34 @@ fn mission_download_with_ardupilot_home_item() {
     let m = out.completed.unwrap();
     assert!(m.home.is_none());
     assert_eq!(m.items[0].seq, 0);
+}
+
+#[test]
+fn a_capped_client_downloads_the_first_items_and_cancels_the_rest() {
+    let mut c = client();
+    c.set_home_item(true);
+    c.set_max_items(3);
+    let ap = header(AUTOPILOT);
+    c.start(0);
+    let out = c.on_message(&ap, &count(u16::MAX), 10);
+    assert_eq!(requested_seq(&out.send), Some(0));
+    assert_eq!(c.download_target(), Some(3));
+    c.on_message(&ap, &item(0, 0.0, 0.0), 20);
+    c.on_message(&ap, &item(1, 100.0, 0.0), 30);
+    let out = c.on_message(&ap, &item(2, 200.0, 0.0), 40);
+    let cancelled = out.send.iter().any(|m| {
+        matches!(m, MavMessage::MISSION_ACK(d) if d.mavtype == MavMissionResult::MAV_MISSION_OPERATION_CANCELLED)
+    });
+    assert!(cancelled, "the vehicle's transfer is ended: {:?}", out.send);
+    assert!(requested_seq(&out.send).is_none(), "no item 3 asked for");
+    let mission = out.completed.expect("complete, in part");
+    assert_eq!((mission.len(), mission.items.len(), mission.count), (3, 2, u16::MAX));
+    assert!(mission.is_partial());
+    assert_eq!(c.phase(), Phase::Done);
+    assert_eq!(c.held().map(|h| (h.count, h.items)), Some((u16::MAX, 3)));
+    assert_eq!(c.items_pending(), 0);
+    // The same count again is the mission held: nothing to download.
+    assert!(c.on_message(&ap, &count(u16::MAX), 50).send.is_empty());
 }
 
 /// `m` as the vehicle sends it to a ground station (255/190) instead of us.
@@ -1071,14 +1118,14 @@ fn a_changed_mission_is_downloaded_again() {
             320 + u64::from(seq),
         );
     }
-    assert_eq!(c.mission().unwrap().items.len(), 3);
+    assert_eq!(c.held().unwrap().items, 3);
     assert_eq!(c.stats().changes, 1);
     // An unsolicited count with another size goes straight to the items.
     let out = c.on_message(&ap, &count(2), 500);
     assert_eq!(requested_seq(&out.send), Some(0));
     c.on_message(&ap, &item(0, 5.0, 5.0), 510);
     c.on_message(&ap, &item(1, 6.0, 6.0), 520);
-    assert_eq!(c.mission().unwrap().items.len(), 2);
+    assert_eq!(c.held().unwrap().items, 2);
     // Someone else uploading: download again once the upload is quiet.
     let gcs = header((255, 190));
     let upload = MavMessage::MISSION_COUNT(MISSION_COUNT_DATA {

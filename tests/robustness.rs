@@ -22,7 +22,7 @@ mod support;
 use std::io::Write;
 use std::sync::{Arc, Mutex};
 
-use intentcas::config::{Autopilot, Config};
+use intentcas::config::{Autopilot, Config, TrafficSource};
 use intentcas::control::Decision;
 use intentcas::daemon::pipeline::StepResult;
 use intentcas::guidance::{Assessment, Phase, ThreatAssessment};
@@ -55,6 +55,13 @@ fn random_and_mutated_frames_never_panic_and_keep_the_world_consistent() {
     // The MPC on nonsense geometry must not make the test slow; a shorter
     // budget still exercises every fallback.
     config.controller.solve_budget_ms = 50;
+    // Traffic from the own system (the ADS-B receiver) and two of the
+    // generator's traffic systems; the others are refused as sources.
+    config.traffic.sources = vec![
+        TrafficSource::System(1),
+        TrafficSource::System(2),
+        TrafficSource::System(3),
+    ];
     let mut h = Harness::new(config, 40);
     let mut g = Gen::new();
     let mut e = SplitMix64(0x5EED_0004);
@@ -565,7 +572,7 @@ fn a_position_that_jumps_faster_than_the_ceiling_is_refused_and_the_track_kept()
 }
 
 #[test]
-fn one_late_datagram_is_no_reboot_but_two_in_a_row_are() {
+fn late_datagrams_are_no_reboot_and_a_reboot_needs_two_messages_on_the_new_clock() {
     let mut w = world();
     let ap = header(AUTOPILOT, 0);
     let rx = header(ADSB_RECEIVER, 0);
@@ -577,34 +584,47 @@ fn one_late_datagram_is_no_reboot_but_two_in_a_row_are() {
         );
     }
     w.apply(&rx, &adsb(0x51, 900.0, 0.0, 10.0), 7_000);
-    // A position from 3 s ago arrives late: refused, the world keeps going.
-    let r = w.apply(&ap, &gpi(4_000, 24.0, 0.0, 8.0, 0.0, 0), 7_000);
-    assert_eq!(r.rejected, Some(Rejection::OutOfOrder));
-    assert!(!r.clock_reset);
+    // Positions from 3 s ago arrive late, several in a row (a radio that
+    // retried): refused, never a reboot, the world keeps going.
+    for k in 0..3u32 {
+        let r = w.apply(
+            &ap,
+            &gpi(4_000 + 100 * k, 24.0 + 0.8 * f64::from(k), 0.0, 8.0, 0.0, 0),
+            7_000,
+        );
+        assert_eq!(r.rejected, Some(Rejection::OutOfOrder), "late {k}");
+        assert!(!r.clock_reset);
+    }
     let r = w.apply(&ap, &gpi(7_100, 48.8, 0.0, 8.0, 0.0, 0), 7_000);
     assert!(r.own_position.is_some() && !r.clock_reset);
-    assert_eq!(w.traffic().len(), 1, "the track survives a late datagram");
-    // The autopilot really restarted a few seconds ago: its clock stays
-    // behind, and the second message on it confirms the reboot.
-    let r = w.apply(&ap, &gpi(3_000, 0.0, 0.0, 8.0, 0.0, 0), 7_100);
+    assert_eq!(w.traffic().len(), 1, "the track survives late datagrams");
+    // A clock that restarted less than LATE_DATAGRAM_MAX_MS behind cannot
+    // be told from a late datagram: refused as one, no reboot.
+    let r = w.apply(&ap, &gpi(100, 0.0, 0.0, 8.0, 0.0, 0), 7_100);
     assert_eq!(r.rejected, Some(Rejection::OutOfOrder));
+    let r = w.apply(&ap, &gpi(7_200, 49.6, 0.0, 8.0, 0.0, 0), 7_100);
+    assert!(r.own_position.is_some() && !r.clock_reset);
+    // The autopilot really restarted, 60 s into the flight: its clock is far
+    // behind, and the second message on it confirms the reboot.
+    for k in 1..=520u32 {
+        w.apply(&ap, &gpi(7_200 + 100 * k, 49.6, 0.0, 0.0, 0.0, 0), 0);
+    }
+    w.apply(&rx, &adsb(0x52, 900.0, 0.0, 10.0), 59_200);
+    let r = w.apply(&ap, &gpi(3_000, 0.0, 0.0, 8.0, 0.0, 0), 59_200);
+    assert_eq!(r.rejected, Some(Rejection::ClockJump));
+    assert!(!r.clock_reset);
     let r = w.apply(
         &ap,
         &MavMessage::ATTITUDE(ATTITUDE_DATA {
             time_boot_ms: 3_050,
             ..Default::default()
         }),
-        7_100,
+        59_200,
     );
     assert!(r.clock_reset, "confirmed");
     assert_eq!(w.vehicle_time_ms(), Some(3_050));
     assert_eq!(w.traffic().len(), 0);
-    // Far back is a reboot at once.
-    w.apply(&ap, &gpi(60_000, 0.0, 0.0, 8.0, 0.0, 0), 3_050);
-    assert!(
-        w.apply(&ap, &gpi(500, 0.0, 0.0, 8.0, 0.0, 0), 60_000)
-            .clock_reset
-    );
+    assert_eq!(w.counters().clock_resets, 1);
 }
 
 // ---------------------------------------------------------------------------
@@ -636,8 +656,15 @@ fn a_reboot_resets_the_control_loop_and_no_stale_plan_is_streamed() {
     let sent_before = f.sent.len();
     let steps_before = f.steps.len();
 
-    // The autopilot reboots: its clock restarts near zero.
+    // The autopilot reboots: its clock restarts near zero. One message on
+    // the new clock is no reboot (until this change it was); the next one
+    // that agrees is.
     f.t_ms = 2_000;
+    let gpi = f.gpi();
+    f.deliver(AUTOPILOT, gpi);
+    assert_eq!(f.clock_resets, 0, "one message is no reboot");
+    assert!(f.pipeline.holds_control());
+    f.t_ms = 2_100;
     let gpi = f.gpi();
     f.deliver(AUTOPILOT, gpi);
     assert_eq!(f.clock_resets, 1);
@@ -690,7 +717,7 @@ fn a_reboot_resets_the_control_loop_and_no_stale_plan_is_streamed() {
     // intruder heard again and solved for.
     f.run_until(8_000);
     let new_steps: Vec<u64> = f.steps[steps_before..].iter().map(|s| s.t_ms).collect();
-    assert_eq!(new_steps, [2_000, 3_000, 4_000, 5_000, 6_000, 7_000, 8_000]);
+    assert_eq!(new_steps, [3_000, 4_000, 5_000, 6_000, 7_000, 8_000]);
     let last = f.steps.last().unwrap();
     assert!(last.solve && last.snapshot.observations.len() == 1);
 }

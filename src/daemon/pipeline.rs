@@ -21,8 +21,6 @@
 //!
 //! Units: vehicle milliseconds for every time here.
 
-use std::collections::BTreeMap;
-
 use tracing::{info, warn};
 
 use crate::config::{Autopilot, Config};
@@ -32,7 +30,7 @@ use crate::link::dialect::{MavAutopilot, NAMED_VALUE_FLOAT_DATA};
 use crate::link::mission::{MissionClient, MissionListener, MissionSettings};
 use crate::link::{MavHeader, MavMessage};
 use crate::model::State;
-use crate::world::{Snapshot, World, WorldSettings};
+use crate::world::{Snapshot, TrafficMissions, World, WorldSettings};
 
 use super::report::{DaemonReport, Engagement, MissionReport, Samples, StatusCounts};
 use super::shadow::ShadowWatch;
@@ -148,12 +146,11 @@ impl Schedule {
 pub struct Pipeline {
     world: World,
     guidance: Guidance,
-    mission_settings: MissionSettings,
     own_mission: MissionClient,
     own_listener: MissionListener,
     overheard_missions: u64,
     own_mission_started: bool,
-    traffic_missions: BTreeMap<u8, MissionClient>,
+    traffic_missions: TrafficMissions,
     schedule: Schedule,
     in_flight: Option<u64>,
     deferred_tick: Option<u64>,
@@ -191,12 +188,11 @@ impl Pipeline {
         Self {
             world: World::new(WorldSettings::from_config(config)),
             guidance: Guidance::new(GuidanceSettings::from_config(config)),
-            mission_settings,
             own_mission,
             own_listener,
             overheard_missions: 0,
             own_mission_started: false,
-            traffic_missions: BTreeMap::new(),
+            traffic_missions: TrafficMissions::from_config(config),
             schedule: Schedule {
                 period_ms,
                 next: None,
@@ -260,14 +256,8 @@ impl Pipeline {
             out.send.extend(self.own_mission.start(now));
         }
         if let Some((system, component)) = applied.new_traffic_system {
-            let mut client = MissionClient::new(system, component, self.mission_settings);
-            let home =
-                self.world.systems().get(&system).is_some_and(|s| {
-                    s.status.autopilot == MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA
-                });
-            client.set_home_item(home);
-            out.send.extend(client.start(now));
-            self.traffic_missions.insert(system, client);
+            out.send
+                .extend(self.traffic_missions.add(&self.world, system, component, now));
         }
         if is_mission_message(message) {
             self.missions_on_message(header, message, now, &mut out);
@@ -285,9 +275,7 @@ impl Pipeline {
         }
         if let Some(t) = applied.vehicle_time {
             out.send.extend(self.own_mission.on_timeout(t));
-            for client in self.traffic_missions.values_mut() {
-                out.send.extend(client.on_timeout(t));
-            }
+            out.send.extend(self.traffic_missions.on_timeout(t));
             // A time at or past the next boundary belongs to the step that
             // boundary starts, not to the plan flown now: it waits for it.
             let step_pending = self.schedule.next.is_some_and(|next| t >= next);
@@ -298,8 +286,7 @@ impl Pipeline {
             }
         }
         if let Some(t) = applied.own_position {
-            let systems = self.world.systems();
-            self.traffic_missions.retain(|s, _| systems.contains_key(s));
+            self.traffic_missions.retain_followed(&self.world);
             if let Some(boundary) = self.schedule.due(t) {
                 if self.in_flight.is_some() {
                     self.overruns += 1;
@@ -349,7 +336,7 @@ impl Pipeline {
         self.solved_last_step = false;
         self.generation += 1;
         self.own_mission.reset();
-        self.traffic_missions.clear();
+        out.send.extend(self.traffic_missions.on_clock_reset(now));
         self.world.set_tracking_progress(false);
         out.send.extend(self.own_mission.start(now));
         self.own_mission_started = true;
@@ -383,16 +370,10 @@ impl Pipeline {
             self.overheard_missions += 1;
             self.world.set_own_mission(mission);
         }
-        let Ok(sender) = u8::try_from(header.system_id) else {
-            return;
-        };
-        if let Some(client) = self.traffic_missions.get_mut(&sender) {
-            let r = client.on_message(header, message, now);
-            out.send.extend(r.send);
-            if let Some(mission) = r.completed {
-                self.world.set_system_mission(sender, mission);
-            }
-        }
+        out.send.extend(
+            self.traffic_missions
+                .on_message(&mut self.world, header, message, None, now),
+        );
     }
 
     /// The result of the step asked for by `request`: the step's messages,

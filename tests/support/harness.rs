@@ -9,7 +9,9 @@
 //!
 //! Every message the pipeline sends is checked as it goes ([`check_sent`]);
 //! [`Harness::check`] checks the world model's promises: a finite own state,
-//! finite tracks within the speed ceiling and the table's cap, counters that
+//! finite tracks within the speed ceiling and the table's cap, at most
+//! `MAX_TRAFFIC_SYSTEMS` traffic systems and their missions within
+//! `traffic.max_mission_items_total`, counters that
 //! add up against what each `apply` returned, snapshot observations that are
 //! finite, nearest first and at most `traffic.max_threats`.
 
@@ -26,7 +28,7 @@ use intentcas::link::{MavHeader, MavMessage};
 use intentcas::prediction::Intent;
 use intentcas::world::plausibility::Rejection;
 use intentcas::world::traffic::MAX_TRACKS;
-use intentcas::world::{Snapshot, World, WorldSettings};
+use intentcas::world::{MAX_TRAFFIC_SYSTEMS, Snapshot, World, WorldSettings};
 
 use super::entropy::Entropy;
 use super::inputs::{self, AUTOPILOT, DAEMON, Gen, ORIGIN_LAT_E7, ORIGIN_LON_E7};
@@ -344,6 +346,14 @@ pub fn check_world(config: &Config, w: &World) {
         w.traffic().len()
     );
     assert!(c.max_tracks <= MAX_TRACKS);
+    assert!(w.systems().len() <= MAX_TRAFFIC_SYSTEMS);
+    let items: usize = w
+        .systems()
+        .values()
+        .filter_map(|s| s.mission.as_ref())
+        .map(|m| m.len())
+        .sum();
+    assert!(items <= config.traffic.max_mission_items_total, "{items} mission items");
     let reports: u64 = w.traffic().tracks().map(|t| t.reports).sum();
     assert!(
         reports <= c.traffic_reports,
