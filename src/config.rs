@@ -1417,12 +1417,12 @@ mod tests {
             ),
             (
                 "[traffic]\nsources = [7, \"somehost:14550\"]",
-                "<config>:2:16",
+                "<config>:2:11",
                 "traffic.sources[1]",
             ),
             (
                 "[traffic]\nsources = [256]",
-                "<config>:2:12",
+                "<config>:2:11",
                 "traffic.sources[0]",
             ),
         ];
