@@ -1056,10 +1056,7 @@ impl LinkConfig {
     /// The signing timestamp file in force: `link.signing_timestamp_file`,
     /// else [`DEFAULT_SIGNING_TIMESTAMP_FILE`] in `state_dir`; `None` without
     /// either.
-    pub fn signing_timestamp_file(
-        &self,
-        state_dir: Option<&Path>,
-    ) -> Option<std::path::PathBuf> {
+    pub fn signing_timestamp_file(&self, state_dir: Option<&Path>) -> Option<std::path::PathBuf> {
         self.signing_timestamp_file
             .clone()
             .or_else(|| state_dir.map(|d| d.join(DEFAULT_SIGNING_TIMESTAMP_FILE)))
@@ -1557,11 +1554,7 @@ mod tests {
                 "traffic.speed_ceiling_mps",
                 "traffic.assumed_speed_mps",
             ),
-            (
-                "[traffic]\nsources = [0]",
-                "traffic.sources",
-                "system id 0",
-            ),
+            ("[traffic]\nsources = [0]", "traffic.sources", "system id 0"),
             (
                 "[traffic]\nsources = [\"10.0.0.1:0\"]",
                 "traffic.sources",
@@ -1644,7 +1637,10 @@ mod tests {
         assert!(!t.accepts(8, None), "an endpoint entry needs the endpoint");
         assert!(t.accepts(8, Some(lan)), "by endpoint, whatever the id");
         let mapped: SocketAddr = "[::ffff:192.168.1.20]:14555".parse().unwrap();
-        assert!(t.accepts(8, Some(mapped)), "IPv4-mapped from a dual-stack socket");
+        assert!(
+            t.accepts(8, Some(mapped)),
+            "IPv4-mapped from a dual-stack socket"
+        );
         let other_port: SocketAddr = "192.168.1.20:14556".parse().unwrap();
         assert!(!t.accepts(8, Some(other_port)));
         assert!(TrafficConfig::default().accepts(200, None), "empty: anyone");

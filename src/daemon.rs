@@ -80,7 +80,7 @@ use tracing::{debug, error, info, warn};
 use crate::config::{Config, ConfigError};
 use crate::control::{ControlError, Controller};
 use crate::link::dialect::{HEARTBEAT_DATA, MavAutopilot, MavModeFlag, MavState, MavType};
-use crate::link::{Identity, Link, LinkError, LinkOptions, MavMessage, Signing};
+use crate::link::{Link, LinkError, LinkOptions, MavMessage};
 use crate::mpc::Fault;
 
 pub use pipeline::{CAS_TICK, Incoming, Pipeline, StepRequest, StepResult, run_step};
@@ -98,8 +98,6 @@ const SHUTDOWN_RETRY: Duration = Duration::from_secs(1);
 const SILENCE_WARNING_PERIOD: Duration = Duration::from_secs(10);
 /// Longest vehicle-time extrapolation of a keep-alive setpoint, ms.
 const KEEPALIVE_MAX_EXTRAPOLATION_MS: u64 = 1_000;
-/// MAVLink's per-channel signing link id for our one link.
-const SIGNING_LINK_ID: u8 = 0;
 /// Wall time after a `CAS_TICK` without any own position before it is sent again.
 pub const TICK_REPEAT_AFTER: Duration = Duration::from_millis(250);
 /// Repeats of one `CAS_TICK` for want of positions (about the simulator's
@@ -122,19 +120,11 @@ pub enum DaemonError {
     Control(#[from] ControlError),
 }
 
-/// The link options of `config`: our ids, signing, reconnection.
+/// The link options of `config`: our ids, the autopilot whose endpoint is
+/// trusted, extra outputs, signing (with its persisted timestamp),
+/// reconnection.
 pub fn link_options(config: &Config) -> Result<LinkOptions, DaemonError> {
-    let identity = Identity {
-        system_id: config.link.system_id,
-        component_id: config.link.component_id,
-    };
-    let mut options = LinkOptions::new(identity);
-    options.signing = config.link.signing_key_bytes()?.map(|key| Signing {
-        key,
-        link_id: SIGNING_LINK_ID,
-        require: config.link.require_signing,
-    });
-    Ok(options)
+    Ok(LinkOptions::from_config(config)?)
 }
 
 /// How to run the daemon beyond its configuration.
@@ -356,7 +346,7 @@ pub async fn run_on_link_with(
             _ = housekeeping.tick() => shell.housekeeping().await,
             received = shell.link.recv_frame() => {
                 match received {
-                    Ok(r) => shell.on_received(&r.header, &r.message).await,
+                    Ok(r) => shell.on_received(&r.header, &r.message, r.from).await,
                     Err(e) if e.is_transient() => debug!("link: {e}"),
                     Err(LinkError::Closed) if !shell.link.is_connected() && shell.link.url().starts_with("file:") => {
                         info!("link: end of the file");
@@ -374,6 +364,9 @@ pub async fn run_on_link_with(
     }
     shell.shutdown().await;
     shell.record_control();
+    if let Err(e) = shell.link.save_signing_timestamp() {
+        warn!("link: the signing timestamp could not be saved: {e}");
+    }
     Ok(shell.report())
 }
 
@@ -465,7 +458,12 @@ impl Shell {
         }
     }
 
-    async fn on_received(&mut self, header: &crate::link::MavHeader, message: &MavMessage) {
+    async fn on_received(
+        &mut self,
+        header: &crate::link::MavHeader,
+        message: &MavMessage,
+        from: Option<std::net::SocketAddr>,
+    ) {
         if !self.heartbeat_sent {
             // On `udpin` the first frame gives us a peer: say who we are now
             // rather than at the next tick (the simulator waits for it).
@@ -473,7 +471,7 @@ impl Shell {
         }
         let now = Instant::now();
         let repeated = self.note_position(header, message, now);
-        let incoming = self.pipeline.on_message(header, message);
+        let incoming = self.pipeline.on_message_from(header, message, from);
         let now_s = self.watch.seconds(now);
         self.watch
             .link
@@ -708,6 +706,11 @@ impl Shell {
                 }
                 self.pipeline.on_link_lost();
                 self.last_tick = None;
+                // A rebooted autopilot (or SITL) may come back from another
+                // port: its next heartbeat on our ids is trusted again.
+                if let Some(old) = self.link.forget_autopilot_endpoint() {
+                    info!(%old, "link: the autopilot's endpoint is learned again from its next heartbeat");
+                }
             }
             Some(watch::LinkChange::Restored) => {
                 info!("link: the autopilot is back");

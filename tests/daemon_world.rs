@@ -734,9 +734,17 @@ fn the_vehicle_clock_going_back_is_a_reboot_once_the_next_message_agrees() {
     let mut w = world_at_origin(|_| {});
     // 59 s of silence: the first message after it is refused, the second
     // agrees with it and the clock resumes.
-    let r = w.apply(&header(AUTOPILOT), &gpi(60_000, 10.0, 0.0, 8.0, 0.0, 0), 1000);
+    let r = w.apply(
+        &header(AUTOPILOT),
+        &gpi(60_000, 10.0, 0.0, 8.0, 0.0, 0),
+        1000,
+    );
     assert_eq!(r.rejected, Some(Rejection::ClockJump));
-    let r = w.apply(&header(AUTOPILOT), &gpi(60_100, 10.8, 0.0, 8.0, 0.0, 0), 1000);
+    let r = w.apply(
+        &header(AUTOPILOT),
+        &gpi(60_100, 10.8, 0.0, 8.0, 0.0, 0),
+        1000,
+    );
     assert_eq!(r.own_position, Some(60_100));
     w.apply(
         &header(ADSB_RECEIVER),
@@ -932,7 +940,10 @@ fn a_capped_client_downloads_the_first_items_and_cancels_the_rest() {
     assert!(cancelled, "the vehicle's transfer is ended: {:?}", out.send);
     assert!(requested_seq(&out.send).is_none(), "no item 3 asked for");
     let mission = out.completed.expect("complete, in part");
-    assert_eq!((mission.len(), mission.items.len(), mission.count), (3, 2, u16::MAX));
+    assert_eq!(
+        (mission.len(), mission.items.len(), mission.count),
+        (3, 2, u16::MAX)
+    );
     assert!(mission.is_partial());
     assert_eq!(c.phase(), Phase::Done);
     assert_eq!(c.held().map(|h| (h.count, h.items)), Some((u16::MAX, 3)));

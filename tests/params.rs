@@ -90,10 +90,10 @@ async fn cas_enable_is_set_to_zero_and_back_from_a_pymavlink_ground_station() {
     let gs_port: Value = serde_json::from_str(&gs_port)
         .unwrap_or_else(|e| panic!("the ground station's first line {gs_port:?}: {e}"));
     let gs_port = gs_port["gs_port"].as_u64().expect("gs_port") as u16;
-    // On `udpin` the daemon answers the last sender, which is the station
-    // while it asks. Once `udpin` answers only the autopilot and the
-    // configured outputs, the station must be one of them:
-    // `config.link.outputs = vec![format!("udpout:127.0.0.1:{gs_port}")];`
+    // On `udpin` the daemon answers only the autopilot's endpoint and the
+    // configured outputs: the station is one of them, as a ground station
+    // beside a companion computer is configured.
+    config.link.outputs = vec![format!("127.0.0.1:{gs_port}")];
     eprintln!("ground station on 127.0.0.1:{gs_port}");
 
     let link = Link::open(&config.link.connect, daemon::link_options(&config).unwrap())

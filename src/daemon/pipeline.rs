@@ -266,6 +266,17 @@ impl Pipeline {
 
     /// Takes in one received message.
     pub fn on_message(&mut self, header: &MavHeader, message: &MavMessage) -> Incoming {
+        self.on_message_from(header, message, None)
+    }
+
+    /// [`Pipeline::on_message`] for a message from the link endpoint `from`
+    /// (checked against `traffic.sources`; `None` where none is known).
+    pub fn on_message_from(
+        &mut self,
+        header: &MavHeader,
+        message: &MavMessage,
+        from: Option<std::net::SocketAddr>,
+    ) -> Incoming {
         let mut out = Incoming::default();
         // ---- parameter protocol (params.rs) ----
         if is_param_message(message) {
@@ -279,7 +290,7 @@ impl Pipeline {
         }
         // ---- end parameter protocol ----
         let now = self.world.vehicle_time_ms().unwrap_or(0);
-        let applied = self.world.apply(header, message, now);
+        let applied = self.world.apply_from(header, message, now, from);
         let now = self.world.vehicle_time_ms().unwrap_or(now);
         out.autopilot_heartbeat = applied.autopilot_heartbeat;
         out.own_position = applied.own_position.is_some();
@@ -316,8 +327,10 @@ impl Pipeline {
             out.send.extend(self.own_mission.start(now));
         }
         if let Some((system, component)) = applied.new_traffic_system {
-            out.send
-                .extend(self.traffic_missions.add(&self.world, system, component, now));
+            out.send.extend(
+                self.traffic_missions
+                    .add(&self.world, system, component, now),
+            );
         }
         if is_mission_message(message) {
             self.missions_on_message(header, message, now, &mut out);
@@ -533,10 +546,13 @@ impl Pipeline {
             self.overheard_missions += 1;
             self.world.set_own_mission(mission);
         }
-        out.send.extend(
-            self.traffic_missions
-                .on_message(&mut self.world, header, message, None, now),
-        );
+        out.send.extend(self.traffic_missions.on_message(
+            &mut self.world,
+            header,
+            message,
+            None,
+            now,
+        ));
     }
 
     /// The result of the step asked for by `request`: the step's messages,

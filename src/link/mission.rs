@@ -695,8 +695,7 @@ impl MissionClient {
         if self.fetch < count {
             info!(
                 system = self.target_system,
-                "mission: the vehicle has {count} items; downloading the first {}",
-                self.fetch
+                "mission: the vehicle has {count} items; downloading the first {}", self.fetch
             );
         }
         self.phase = Phase::Items { count, next: 0 };

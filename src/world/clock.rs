@@ -173,7 +173,10 @@ mod tests {
         assert_eq!(feed(&mut c, 10_100), ClockVerdict::Normal);
         assert_eq!(feed(&mut c, 9_200), ClockVerdict::Normal);
         assert_eq!(c.now(), Some(10_100), "a reordered time moves nothing");
-        assert_eq!(feed(&mut c, 10_100 + MAX_CLOCK_STEP_MS), ClockVerdict::Normal);
+        assert_eq!(
+            feed(&mut c, 10_100 + MAX_CLOCK_STEP_MS),
+            ClockVerdict::Normal
+        );
         assert_eq!(c.now(), Some(12_100));
     }
 
@@ -231,12 +234,18 @@ mod tests {
     fn one_message_a_little_ahead_cannot_make_the_genuine_clock_a_reboot() {
         let mut c = clock_at(100_000);
         // Forged, within one step: taken.
-        assert_eq!(feed(&mut c, 100_000 + MAX_CLOCK_STEP_MS), ClockVerdict::Normal);
+        assert_eq!(
+            feed(&mut c, 100_000 + MAX_CLOCK_STEP_MS),
+            ClockVerdict::Normal
+        );
         // The genuine clock goes on behind it: late or reordered, never a
         // reboot candidate, and on the clock again once it catches up.
         for k in 1..=30 {
             let v = feed(&mut c, 100_000 + 100 * k);
-            assert!(matches!(v, ClockVerdict::Late | ClockVerdict::Normal), "{k}: {v:?}");
+            assert!(
+                matches!(v, ClockVerdict::Late | ClockVerdict::Normal),
+                "{k}: {v:?}"
+            );
             assert_eq!(c.candidate(), None);
         }
         assert_eq!(c.now(), Some(103_000));

@@ -161,7 +161,13 @@ impl TrafficMissions {
     /// just registered (`Applied::new_traffic_system`): returns the request
     /// to send. A system already followed, or one beyond
     /// [`MAX_TRAFFIC_SYSTEMS`], gets nothing.
-    pub fn add(&mut self, world: &World, system: u8, component: u8, now_ms: u64) -> Vec<MavMessage> {
+    pub fn add(
+        &mut self,
+        world: &World,
+        system: u8,
+        component: u8,
+        now_ms: u64,
+    ) -> Vec<MavMessage> {
         if self.entries.contains_key(&system) || self.entries.len() >= MAX_TRAFFIC_SYSTEMS {
             return Vec::new();
         }

@@ -203,7 +203,12 @@ impl World {
     /// before, flown on, would be) the autopilot has really moved its
     /// estimate (an EKF reset after a GNSS glitch) and we follow it, as it
     /// does; refusals scattered about are no such series.
-    fn check_own_jump(&mut self, t: u64, position: Point, velocity: Vector) -> Result<(), Rejection> {
+    fn check_own_jump(
+        &mut self,
+        t: u64,
+        position: Point,
+        velocity: Vector,
+    ) -> Result<(), Rejection> {
         let Some(own) = &self.own else {
             return Ok(());
         };

@@ -131,7 +131,11 @@ fn a_forged_far_future_attitude_resets_nothing_and_the_genuine_stream_goes_on() 
     let r = w.apply(&header(AUTOPILOT), &attitude(0x7FFF_FFFF), 60_000);
     assert_eq!(r.rejected, Some(Rejection::ClockJump));
     assert_eq!(r.vehicle_time, None);
-    assert_eq!(w.vehicle_time_ms(), Some(60_000), "the world keeps its clock");
+    assert_eq!(
+        w.vehicle_time_ms(),
+        Some(60_000),
+        "the world keeps its clock"
+    );
     // The genuine messages right after it: every one taken, no reset.
     for t in (60_100..=62_000).step_by(100) {
         let r = w.apply(&header(AUTOPILOT), &attitude(t), t);
@@ -154,7 +158,11 @@ fn one_message_far_back_is_no_reboot_but_two_that_agree_are() {
     let r = w.apply(&header(AUTOPILOT), &gpi(500, 0.0), 300_000);
     assert_eq!(r.rejected, Some(Rejection::ClockJump));
     assert!(!r.clock_reset);
-    let r = w.apply(&header(AUTOPILOT), &gpi(300_100, north_at(300_100)), 300_000);
+    let r = w.apply(
+        &header(AUTOPILOT),
+        &gpi(300_100, north_at(300_100)),
+        300_000,
+    );
     assert_eq!(r.own_position, Some(300_100));
     // However far back, one message is never enough.
     let r = w.apply(&header(AUTOPILOT), &attitude(0), 300_100);
@@ -193,7 +201,11 @@ fn a_forward_jump_of_60_s_with_a_position_5_km_away_is_refused() {
     let t = 10_100 + MAX_CLOCK_STEP_MS;
     let r = w.apply(&header(AUTOPILOT), &gpi(t, 5_000.0), 10_100);
     assert_eq!(r.rejected, Some(Rejection::Jump));
-    assert_eq!(w.vehicle_time_ms(), Some(10_100), "a refused position moves no clock");
+    assert_eq!(
+        w.vehicle_time_ms(),
+        Some(10_100),
+        "a refused position moves no clock"
+    );
 }
 
 #[test]
@@ -291,18 +303,36 @@ fn traffic_is_taken_only_from_the_sources_listed() {
     let r = w.apply(&header(ADSB_RECEIVER), &adsb(0x51, 900.0), 1_000);
     assert_eq!(r.rejected, Some(Rejection::Source));
     // From the listed endpoint, whatever ids it claims.
-    let r = w.apply_from(&header(ADSB_RECEIVER), &adsb(0x51, 900.0), 1_000, Some(endpoint));
+    let r = w.apply_from(
+        &header(ADSB_RECEIVER),
+        &adsb(0x51, 900.0),
+        1_000,
+        Some(endpoint),
+    );
     assert_eq!(r.rejected, None);
     assert!(r.track.is_some());
     // The same ids from elsewhere, or with no endpoint known: refused.
     let elsewhere: SocketAddr = "10.0.0.9:14556".parse().unwrap();
-    let r = w.apply_from(&header(ADSB_RECEIVER), &adsb(0x52, 950.0), 1_000, Some(elsewhere));
+    let r = w.apply_from(
+        &header(ADSB_RECEIVER),
+        &adsb(0x52, 950.0),
+        1_000,
+        Some(elsewhere),
+    );
     assert_eq!(r.rejected, Some(Rejection::Source));
     // A MAVLink traffic system by its id, from anywhere.
-    let r = w.apply_from(&header((7, 1)), &heartbeat(AUTO, true), 1_000, Some(elsewhere));
+    let r = w.apply_from(
+        &header((7, 1)),
+        &heartbeat(AUTO, true),
+        1_000,
+        Some(elsewhere),
+    );
     assert_eq!(r.new_traffic_system, Some((7, 1)));
     let r = w.apply(&header((8, 1)), &heartbeat(AUTO, true), 1_000);
-    assert_eq!((r.rejected, r.new_traffic_system), (Some(Rejection::Source), None));
+    assert_eq!(
+        (r.rejected, r.new_traffic_system),
+        (Some(Rejection::Source), None)
+    );
     let r = w.apply(&header((8, 1)), &gpi(1_000, 500.0), 1_000);
     assert_eq!(r.rejected, Some(Rejection::Source));
     assert_eq!(w.systems().len(), 1);
@@ -468,7 +498,11 @@ fn downloads_at_once_beyond_the_total_take_what_is_left_or_wait() {
         .values()
         .filter_map(|s| s.mission.as_ref().map(|m| m.len()))
         .collect();
-    assert_eq!(lens, [300, 300, 300, 100], "three whole, one with what was left");
+    assert_eq!(
+        lens,
+        [300, 300, 300, 100],
+        "three whole, one with what was left"
+    );
     assert_eq!(m.stats().abandoned, 4);
     assert_eq!(m.items_held(), 1_000);
     assert!(v.most_held <= 1_000);

@@ -353,7 +353,10 @@ pub fn check_world(config: &Config, w: &World) {
         .filter_map(|s| s.mission.as_ref())
         .map(|m| m.len())
         .sum();
-    assert!(items <= config.traffic.max_mission_items_total, "{items} mission items");
+    assert!(
+        items <= config.traffic.max_mission_items_total,
+        "{items} mission items"
+    );
     let reports: u64 = w.traffic().tracks().map(|t| t.reports).sum();
     assert!(
         reports <= c.traffic_reports,
