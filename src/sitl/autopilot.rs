@@ -323,6 +323,7 @@ pub(crate) struct Autopilot {
     loop_mission: bool,
     /// How long a setpoint steers after the stream was last heard, ms.
     freshness_ms: u64,
+    control_period_ms: u64,
     silence: GuidedSilence,
 }
 
@@ -361,6 +362,7 @@ impl Autopilot {
             px4_loss_mode,
             loop_mission,
             freshness_ms: control_period_ms,
+            control_period_ms,
             silence: GuidedSilence::default(),
         };
         if let Some(target) = ap.targets.first() {
@@ -521,6 +523,16 @@ impl Autopilot {
     /// A setpoint keeps steering this long after the stream was last heard, ms.
     pub fn set_freshness(&mut self, ms: u64) {
         self.freshness_ms = ms;
+    }
+
+    /// How much later than on a clean link the stream is known to have been
+    /// alive, ms: over a lossy link keep-alives count at the next control
+    /// boundary ([`Autopilot::note_keepalive`]), so `GUID_TIMEOUT` and
+    /// `COM_OF_LOSS_T` are counted from as late, or a lost step setpoint
+    /// would look like a second of silence that the real autopilot, hearing
+    /// the keep-alives at once, never sees.
+    fn accounting_lag_ms(&self) -> u64 {
+        self.freshness_ms.saturating_sub(self.control_period_ms)
     }
 
     /// Applies a command that is due at `now`.
@@ -826,7 +838,7 @@ impl Autopilot {
                 let last = self
                     .heard_ms
                     .map_or(self.mode_since_ms, |h| h.max(self.mode_since_ms));
-                if now.saturating_sub(last) > COM_OF_LOSS_T_MS {
+                if now.saturating_sub(last) > COM_OF_LOSS_T_MS + self.accounting_lag_ms() {
                     let to = self.px4_loss_mode;
                     self.set_mode(
                         now,
@@ -861,10 +873,11 @@ impl Autopilot {
                     return self.steer_to(f.target);
                 }
                 let fresh = self.fresh(now);
+                let timeout = GUID_TIMEOUT_MS + self.accounting_lag_ms();
                 let timed_out = self.flavour == Flavour::ArdupilotCopter
                     && self
                         .heard_ms
-                        .is_none_or(|h| now.saturating_sub(h) > GUID_TIMEOUT_MS);
+                        .is_none_or(|h| now.saturating_sub(h) > timeout);
                 match self.setpoint {
                     Some(sp) if fresh => {
                         self.speed_cmd = sp.speed;
@@ -1531,6 +1544,60 @@ mod tests {
                 assert!(d <= 1.5, "{f}: {d} m");
             }
         }
+    }
+
+    #[test]
+    fn over_a_lossy_link_a_lost_step_setpoint_is_no_offboard_loss() {
+        // As the engine runs it over a lossy link: control period 1 s,
+        // setpoints stamped T act at T + 500 ms, the keep-alives of step T
+        // are noted at the next boundary's wait point, T + 1.5 s.
+        let mut ap = flavour(Flavour::Px4, COM_OBL_RC_ACT_DEFAULT);
+        ap.set_freshness(2_000);
+        let sp = |stamp_ms: u64, keepalive| Setpoint {
+            stamp_ms,
+            effective_ms: stamp_ms + 500,
+            speed: 8.0,
+            yaw_rate: 0.0,
+            keepalive,
+        };
+        let offboard = modes::custom_mode(Flavour::Px4, FlightMode::Guided).unwrap();
+        let mut t = 0;
+        let mut events = Vec::new();
+        while t < 20_000 {
+            events.extend(ap.update(t));
+            let boundary = t.checked_sub(500).filter(|b| b % 1_000 == 0);
+            if let Some(b) = boundary.filter(|b| (1_000..=13_000).contains(b)) {
+                for k in 1..10 {
+                    ap.note_keepalive(sp(b - 1_000 + 100 * k, true));
+                }
+            }
+            // The step setpoint of 8 s is lost; the stream stops after 12 s.
+            if let Some(b) = boundary.filter(|b| *b != 8_000 && *b <= 12_000) {
+                ap.apply_setpoint(sp(b, false));
+            }
+            if t == 1_500 {
+                events.extend(ap.apply_command(t, set_mode(offboard)));
+            }
+            ap.integrate(t, 0.1);
+            t += 100;
+        }
+        let changes: Vec<(FlightMode, ModeChangeBy)> = events
+            .iter()
+            .filter_map(|e| match e {
+                Event::ModeChanged { mode, by } => Some((*mode, *by)),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(
+            changes,
+            [
+                (FlightMode::Guided, ModeChangeBy::Daemon),
+                (FlightMode::PositionHold, ModeChangeBy::Failsafe)
+            ]
+        );
+        // The last keep-alive took effect at 13.4 s (noted at 13.5 s):
+        // COM_OF_LOSS_T plus the period the accounting lags, and a tick.
+        assert_eq!(ap.mode_since_ms, 15_500);
     }
 
     #[test]
