@@ -953,10 +953,7 @@ impl LinkConfig {
     /// The signing timestamp file in force: `link.signing_timestamp_file`,
     /// else [`DEFAULT_SIGNING_TIMESTAMP_FILE`] in `state_dir`; `None` without
     /// either.
-    pub fn signing_timestamp_file(
-        &self,
-        state_dir: Option<&Path>,
-    ) -> Option<std::path::PathBuf> {
+    pub fn signing_timestamp_file(&self, state_dir: Option<&Path>) -> Option<std::path::PathBuf> {
         self.signing_timestamp_file
             .clone()
             .or_else(|| state_dir.map(|d| d.join(DEFAULT_SIGNING_TIMESTAMP_FILE)))
@@ -1354,6 +1351,36 @@ mod tests {
                 "[link]\nrequire_signing = true",
                 "link.require_signing",
                 "needs link.signing_key",
+            ),
+            (
+                "[link]\nconnect = \"udpout:10.0.0.1:14550\"\nautopilot_endpoint = \"10.0.0.1:14550\"",
+                "link.autopilot_endpoint",
+                "applies to udpin links only",
+            ),
+            (
+                "[link]\nautopilot_endpoint = \"localhost:14550\"",
+                "link.autopilot_endpoint",
+                "must be IP:PORT",
+            ),
+            (
+                "[link]\noutputs = [\"10.0.0.1:14550\", \"10.0.0.1\"]",
+                "link.outputs[1]",
+                "must be IP:PORT",
+            ),
+            (
+                "[link]\nconnect = \"tcpout:10.0.0.1:5760\"\noutputs = [\"10.0.0.1:14550\"]",
+                "link.outputs",
+                "needs a udpin, udpout or udpbcast link",
+            ),
+            (
+                "[link]\nsigning_key = \"00\"\nsigning_key_file = \"/k\"",
+                "link.signing_key_file",
+                "both set",
+            ),
+            (
+                "[link]\nsigning_key_file = \"/nonexistent/intentcas.key\"",
+                "link.signing_key_file",
+                "/nonexistent/intentcas.key: cannot read",
             ),
             (
                 "[guidance]\nsetpoint_rate_hz = 1",

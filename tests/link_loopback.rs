@@ -2,6 +2,11 @@
 //! garbage that must not stop the receiver, TCP reconnection, signing, the
 //! tlog tap and cancel-safety. Every port is chosen by the system (port 0) and
 //! read back; nothing here uses a fixed port.
+//!
+//! The daemon side of the `udpin` tests serves an autopilot
+//! ([`AutopilotPeer`], as the daemon does): it replies to the sender of the
+//! autopilot's first heartbeat, not to the last sender (`tests/link_trust.rs`
+//! tests that rule against a third party).
 
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
@@ -9,8 +14,8 @@ use std::time::Duration;
 
 use intentcas::link::dialect::{HEARTBEAT_DATA, MavAutopilot, MavModeFlag, MavState, MavType};
 use intentcas::link::{
-    Backoff, Identity, Link, LinkError, LinkOptions, MavHeader, MavMessage, MavlinkVersion,
-    Received, Rejection, Signing, frame,
+    AutopilotPeer, Backoff, Identity, Link, LinkError, LinkOptions, MavHeader, MavMessage,
+    MavlinkVersion, Received, Rejection, Signing, frame,
 };
 use intentcas::tlog::{TlogReader, TlogWriter};
 use rand::{RngExt, SeedableRng};
@@ -56,8 +61,15 @@ fn options(identity: Identity) -> LinkOptions {
     }
 }
 
+/// The daemon's options: our ids, serving the autopilot at 1/1.
+fn daemon_options() -> LinkOptions {
+    LinkOptions::new(DAEMON).with_autopilot(AutopilotPeer::default())
+}
+
 async fn udpin() -> (Link, SocketAddr) {
-    let link = Link::connect("udpin:127.0.0.1:0", DAEMON).await.unwrap();
+    let link = Link::connect_with("udpin:127.0.0.1:0", daemon_options())
+        .await
+        .unwrap();
     let addr = link.local_addr().unwrap();
     assert_ne!(addr.port(), 0);
     (link, addr)
@@ -89,9 +101,10 @@ fn header(identity: Identity, sequence: u8) -> MavHeader {
 }
 
 #[tokio::test]
-async fn udpin_and_udpout_talk_both_ways_and_reply_to_the_sender() {
+async fn udpin_and_udpout_talk_both_ways_and_reply_to_the_autopilot() {
     let (daemon, addr) = udpin().await;
-    // Nobody has spoken to the daemon yet: nowhere to send, and it says so.
+    // The autopilot has not spoken to the daemon yet: nowhere to send, and
+    // it says so.
     assert!(matches!(
         daemon.send(&heartbeat(0)).await,
         Err(LinkError::NoPeer)
@@ -112,6 +125,7 @@ async fn udpin_and_udpout_talk_both_ways_and_reply_to_the_sender() {
         assert_eq!(got.from, Some(sim_addr));
     }
     assert_eq!(daemon.peer(), Some(sim_addr));
+    assert_eq!(daemon.autopilot_endpoint(), Some(sim_addr));
 
     daemon.send(&heartbeat(42)).await.unwrap();
     daemon.send(&heartbeat(43)).await.unwrap();
@@ -531,7 +545,7 @@ fn rejected(r: Result<Received, LinkError>) -> Rejection {
 async fn signed_frames_pass_and_unsigned_or_forged_ones_are_refused() {
     let options = LinkOptions {
         signing: signing(0x5A, true),
-        ..LinkOptions::new(DAEMON)
+        ..daemon_options()
     };
     let daemon = Link::connect_with("udpin:127.0.0.1:0", options)
         .await
@@ -567,6 +581,9 @@ async fn signed_frames_pass_and_unsigned_or_forged_ones_are_refused() {
     let stats = daemon.stats();
     assert_eq!(stats.rejected_unsigned, 2);
     assert_eq!(stats.rejected_bad_signature, 2);
+    // The signature is checked first: a forgery under the autopilot's ids
+    // from elsewhere counts as badly signed, not as a wrong endpoint.
+    assert_eq!(stats.rejected_wrong_endpoint, 0);
     assert_eq!(stats.frames_in, 2);
 
     // What the daemon sends is signed, and verifies under the shared key.
@@ -580,7 +597,7 @@ async fn signed_frames_pass_and_unsigned_or_forged_ones_are_refused() {
 async fn with_a_key_but_not_required_unsigned_passes_and_forged_does_not() {
     let options = LinkOptions {
         signing: signing(0x11, false),
-        ..LinkOptions::new(DAEMON)
+        ..daemon_options()
     };
     let daemon = Link::connect_with("udpin:127.0.0.1:0", options)
         .await

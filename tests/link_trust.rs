@@ -126,7 +126,10 @@ fn rejection(r: Result<Received, LinkError>) -> Rejection {
     match r {
         Err(LinkError::Rejected { reason, .. }) => reason,
         Err(e) => panic!("expected a rejection, got error {e}"),
-        Ok(r) => panic!("expected a rejection, got {:?} from {:?}", r.message, r.from),
+        Ok(r) => panic!(
+            "expected a rejection, got {:?} from {:?}",
+            r.message, r.from
+        ),
     }
 }
 
@@ -207,7 +210,9 @@ async fn a_third_partys_heartbeats_never_take_our_frames_over() {
                 .await
                 .unwrap();
             sequence = sequence.wrapping_add(1);
-            let got = next(&mut inbox).await.expect("a third party's own heartbeat is fine");
+            let got = next(&mut inbox)
+                .await
+                .expect("a third party's own heartbeat is fine");
             assert_eq!(got.header.system_id, u32::from(THIRD_PARTY.0));
         }
         link.send(message).await.expect("sent to the autopilot");
@@ -372,7 +377,11 @@ fn temp_dir(name: &str) -> PathBuf {
 /// bytes: the 6 bytes after the link id that opens the 13-byte signature.
 fn signature_timestamp(datagram: &[u8]) -> u64 {
     assert_eq!(datagram[0], frame::MAGIC_V2);
-    assert_eq!(datagram[2] & frame::IFLAG_SIGNED, frame::IFLAG_SIGNED, "unsigned");
+    assert_eq!(
+        datagram[2] & frame::IFLAG_SIGNED,
+        frame::IFLAG_SIGNED,
+        "unsigned"
+    );
     let signature = &datagram[datagram.len() - frame::SIGNATURE_LEN..];
     let mut le = [0u8; 8];
     le[..6].copy_from_slice(&signature[1..7]);
@@ -409,7 +418,9 @@ async fn restart_with_clock_back(timestamp_file: Option<PathBuf>) -> (u64, u64) 
     let clock = Arc::new(TestClock(AtomicU64::new(start)));
     let first = signing_link(receiver_addr, &clock, timestamp_file.clone()).await;
     for k in 0..60 {
-        clock.0.store(start + k * 10 * UNITS_PER_SECOND, Ordering::Relaxed);
+        clock
+            .0
+            .store(start + k * 10 * UNITS_PER_SECOND, Ordering::Relaxed);
         first.send(&heartbeat(1)).await.expect("sends");
     }
     drop(first);
@@ -420,7 +431,9 @@ async fn restart_with_clock_back(timestamp_file: Option<PathBuf>) -> (u64, u64) 
     let last = *stamps.last().expect("sent");
 
     // The companion computer reboots without a real-time clock: a day back.
-    clock.0.store(start - 86_400 * UNITS_PER_SECOND, Ordering::Relaxed);
+    clock
+        .0
+        .store(start - 86_400 * UNITS_PER_SECOND, Ordering::Relaxed);
     let second = signing_link(receiver_addr, &clock, timestamp_file).await;
     second.send(&heartbeat(2)).await.expect("sends");
     let again = drain(&receiver).await;
@@ -470,7 +483,10 @@ fn a_signing_key_file_others_can_read_is_refused() {
     let config = Config::from_toml_str(&config_text).expect("0600 is accepted");
     let options = LinkOptions::from_config(&config).expect("options");
     let signing = options.signing.expect("signing");
-    assert_eq!((signing.key[0], signing.key[1], signing.key[31]), (0x00, 0x11, 0xff));
+    assert_eq!(
+        (signing.key[0], signing.key[1], signing.key[31]),
+        (0x00, 0x11, 0xff)
+    );
     assert!(signing.require);
     assert_eq!(
         options.signing_timestamp_file,

@@ -22,7 +22,7 @@ use intentcas::daemon::{self, pipeline::Pipeline};
 use intentcas::link::dialect::{
     COMMAND_LONG_DATA, GLOBAL_POSITION_INT_DATA, MavCmd, MavModeFlag, SET_MODE_DATA,
 };
-use intentcas::link::{Link, MavHeader, MavMessage, MavlinkVersion, Signing, frame};
+use intentcas::link::{Link, LinkOptions, MavHeader, MavMessage, MavlinkVersion, Signing, frame};
 use intentcas::sitl::{Sitl, SitlOptions};
 use mavlink::{MAVLinkV2MessageRaw, SigningConfig, SigningData};
 
@@ -107,12 +107,21 @@ async fn a_signing_daemon_ignores_unsigned_commands_and_forged_positions_and_fli
     let mut config = flight::daemon_config(&enc, Autopilot::default());
     config.link.signing_key = Some(hex(&KEY));
     config.link.require_signing = true;
-    let link = Link::open(
-        &config.link.connect,
-        daemon::link_options(&config).expect("options"),
-    )
-    .await
-    .expect("binds");
+    // The signing timestamp goes to a state directory of the test's own.
+    let state_dir = std::env::temp_dir().join(format!("intentcas-signing-{}", std::process::id()));
+    config.daemon.state_dir = Some(state_dir.clone());
+    // The daemon's options, autopilot endpoint pinning included: the
+    // attacker's frames under the autopilot's ids come from another port,
+    // but the signature is checked first, so every one still counts as
+    // unsigned or badly signed.
+    let options = LinkOptions::from_config(&config).expect("options");
+    assert_eq!(
+        options.signing_timestamp_file,
+        Some(state_dir.join("signing-timestamp"))
+    );
+    let link = Link::open(&config.link.connect, options)
+        .await
+        .expect("binds");
     let daemon_addr = link.local_addr().expect("udp");
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let d = tokio::spawn(daemon::run_on_link(config, link, async move {
@@ -177,6 +186,8 @@ async fn a_signing_daemon_ignores_unsigned_commands_and_forged_positions_and_fli
     tokio::time::sleep(Duration::from_millis(500)).await;
     let _ = stop.send(());
     let d = d.await.expect("joins").expect("runs");
+    assert!(state_dir.join("signing-timestamp").exists());
+    let _ = std::fs::remove_dir_all(&state_dir);
 
     let (n_unsigned, n_forged) = (
         sent.unsigned.load(Ordering::Relaxed),
@@ -194,6 +205,7 @@ async fn a_signing_daemon_ignores_unsigned_commands_and_forged_positions_and_fli
     // nothing the simulator signed was (the counts are exact).
     assert_eq!(d.link.rejected_unsigned, n_unsigned);
     assert_eq!(d.link.rejected_bad_signature, n_forged);
+    assert_eq!(d.link.rejected_wrong_endpoint, 0);
     // The world saw only what the link accepted: no forged own state, no
     // clock from the future, no reboot.
     assert_eq!(d.world.messages, d.link.frames_in);

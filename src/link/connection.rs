@@ -34,7 +34,9 @@ use super::{
     Backoff, DEFAULT_SIGNING_LINK_ID, Identity, LinkError, MavHeader, MavMessage, MavlinkVersion,
     Rejection, Signing,
 };
-use crate::config::{Config, ConfigError, DEFAULT_AUTOPILOT_COMPONENT_ID, DEFAULT_AUTOPILOT_SYSTEM_ID};
+use crate::config::{
+    Config, ConfigError, DEFAULT_AUTOPILOT_COMPONENT_ID, DEFAULT_AUTOPILOT_SYSTEM_ID,
+};
 use crate::tlog::{TlogWriter, unix_time_us};
 
 /// A tlog shared between a link and whoever flushes or closes it.
@@ -412,7 +414,10 @@ impl Link {
                 Signer::open(
                     signing,
                     Arc::clone(&options.signing_clock),
-                    options.signing_timestamp_file.clone().map(TimestampStore::new),
+                    options
+                        .signing_timestamp_file
+                        .clone()
+                        .map(TimestampStore::new),
                 )
                 .map_err(|e| LinkError::SigningTimestamp {
                     path: e.path,

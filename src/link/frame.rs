@@ -487,6 +487,94 @@ mod tests {
     }
 
     #[test]
+    fn sixty_kilobytes_of_0xfe_cost_no_checksum() {
+        // Every byte is a MAVLink 1 frame start announcing 254 bytes of
+        // message 254 (DEBUG, 9 bytes): the old split ran a checksum over
+        // ~260 bytes at each of the 60 000 offsets.
+        let datagram = vec![MAGIC_V1; 60_000];
+        let split = split_datagram_counted(&datagram, |_, _| panic!("no frame here"));
+        assert_eq!(split.checksums, 0);
+        assert_eq!(split.discarded, 60_000);
+        assert!(!split.budget_exhausted);
+        // A real frame after it is still found.
+        let mut datagram = datagram;
+        datagram.extend(encode(MavlinkVersion::V1, header(), &heartbeat()).unwrap());
+        let split = split_datagram_counted(&datagram, |_, layout| {
+            assert_eq!(layout.header, header());
+        });
+        assert_eq!(
+            (split.frames, split.checksums, split.discarded),
+            (1, 1, 60_000)
+        );
+    }
+
+    /// Garbage made to pass the header test at every tenth byte: MAVLink 2
+    /// heartbeat headers announcing 255-byte payloads, checksums wrong.
+    fn plausible_garbage(len: usize) -> Vec<u8> {
+        let candidate = [MAGIC_V2, 0xFF, 0, 0, 0, 1, 1, 0, 0, 0];
+        candidate.iter().copied().cycle().take(len).collect()
+    }
+
+    #[test]
+    fn checksum_work_is_linear_in_the_datagram_even_for_plausible_garbage() {
+        for len in [600, 6_000, 60_000] {
+            let datagram = plausible_garbage(len);
+            let split = split_datagram_counted(&datagram, |_, _| panic!("no frame here"));
+            assert_eq!(split.discarded, len);
+            assert!(split.checksums > 0);
+            let bound = CHECKSUM_BUDGET_FACTOR * len + 2 * mavlink::consts::MAX_FRAME_SIZE;
+            assert!(
+                split.checksum_bytes <= bound,
+                "{len} bytes: {} bytes of checksum > {bound}",
+                split.checksum_bytes
+            );
+        }
+        // Unbounded, a candidate every 10 bytes at ~265 bytes each would be
+        // 26 times the datagram: the budget is what stopped it.
+        assert!(split_datagram_counted(&plausible_garbage(60_000), |_, _| {}).budget_exhausted);
+    }
+
+    #[test]
+    fn valid_frames_cost_their_own_length_once() {
+        let one = encode(MavlinkVersion::V2, header(), &heartbeat()).unwrap();
+        let datagram: Vec<u8> = one.iter().copied().cycle().take(one.len() * 100).collect();
+        let split = split_datagram_counted(&datagram, |_, _| {});
+        assert_eq!(
+            (split.frames, split.checksums, split.discarded),
+            (100, 100, 0)
+        );
+        assert!(split.checksum_bytes < datagram.len());
+    }
+
+    #[test]
+    fn a_mavlink1_frame_of_the_wrong_length_for_its_id_is_not_a_candidate() {
+        let mut bytes = encode(MavlinkVersion::V1, header(), &heartbeat()).unwrap();
+        let Scan::Frame(layout) = scan(&bytes) else {
+            panic!("not a frame");
+        };
+        assert!(plausible(&layout));
+        // The same heartbeat announced one byte longer, checksum fixed up.
+        bytes[1] += 1;
+        bytes.insert(V1_HEADER_LEN + 9, 0);
+        let crc = calculate_crc(&bytes[1..V1_HEADER_LEN + 10], extra_crc(0).unwrap());
+        bytes.truncate(V1_HEADER_LEN + 10);
+        bytes.extend(crc.to_le_bytes());
+        let Scan::Frame(layout) = scan(&bytes) else {
+            panic!("not a frame");
+        };
+        assert_eq!(check(&bytes, &layout), Checksum::Valid);
+        assert!(!plausible(&layout));
+        // Truncated MAVLink 2 payloads are plausible down to one byte.
+        let zeros = MavMessage::ATTITUDE(crate::link::dialect::ATTITUDE_DATA::default());
+        let v2 = encode(MavlinkVersion::V2, header(), &zeros).unwrap();
+        let Scan::Frame(layout) = scan(&v2) else {
+            panic!("not a frame");
+        };
+        assert_eq!(layout.payload_len, 1);
+        assert!(plausible(&layout));
+    }
+
+    #[test]
     fn v1_refuses_wide_ids() {
         let msg = MavMessage::default_message_from_id(300).unwrap();
         assert!(matches!(

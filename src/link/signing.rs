@@ -411,16 +411,17 @@ mod tests {
             component_id: 1,
             sequence,
         };
-        raw.serialize_message_for_signing(header, &MavMessage::HEARTBEAT(HEARTBEAT_DATA::default()));
+        raw.serialize_message_for_signing(
+            header,
+            &MavMessage::HEARTBEAT(HEARTBEAT_DATA::default()),
+        );
         signer.sign(&mut raw);
         raw.raw_bytes().to_vec()
     }
 
     fn temp_store(name: &str) -> TimestampStore {
-        let dir = std::env::temp_dir().join(format!(
-            "intentcas-signing-{}-{name}",
-            std::process::id()
-        ));
+        let dir =
+            std::env::temp_dir().join(format!("intentcas-signing-{}-{name}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         TimestampStore::new(dir.join("sub").join("signing-timestamp"))
     }
@@ -458,33 +459,40 @@ mod tests {
         let clock = Arc::new(Clock(AtomicU64::new(10 * PERSIST_INTERVAL)));
         let receiver = Signer::open(&signing(), clock.clone(), None).unwrap();
         clock.0.store(8 * PERSIST_INTERVAL, Ordering::Relaxed);
-        let behind = Signer::open(&signing(), clock.clone(), None).unwrap();
+        let behind = signed_frame(&Signer::open(&signing(), clock.clone(), None).unwrap(), 0);
         clock.0.store(20 * PERSIST_INTERVAL, Ordering::Relaxed);
-        let ahead = Signer::open(&signing(), clock.clone(), None).unwrap();
+        let ahead = signed_frame(&Signer::open(&signing(), clock.clone(), None).unwrap(), 0);
         clock.0.store(10 * PERSIST_INTERVAL, Ordering::Relaxed);
-        assert_eq!(receiver.verify(&signed_frame(&behind, 0), true), Verdict::Bad);
-        assert_eq!(receiver.verify(&signed_frame(&ahead, 0), true), Verdict::Valid);
+        assert_eq!(receiver.verify(&behind, true), Verdict::Bad);
+        assert_eq!(receiver.verify(&ahead, true), Verdict::Valid);
         assert!(receiver.next_timestamp() > 20 * PERSIST_INTERVAL);
     }
 
     #[test]
     fn the_store_is_written_at_open_and_once_a_minute_and_never_goes_back() {
         let store = temp_store("minute");
-        let t0 = 1_000 * PERSIST_INTERVAL;
+        let t0 = 100_000 * PERSIST_INTERVAL;
         let clock = Arc::new(Clock(AtomicU64::new(t0)));
         let signer = Signer::open(&signing(), clock.clone(), Some(store.clone())).unwrap();
         assert_eq!(store.load().unwrap(), Some(t0));
         let mut last = 0;
         // Ten minutes of frames every 10 s of clock.
         for k in 0..60u64 {
-            clock.0.store(t0 + k * 10 * UNITS_PER_SECOND, Ordering::Relaxed);
+            clock
+                .0
+                .store(t0 + k * 10 * UNITS_PER_SECOND, Ordering::Relaxed);
             last = frame_timestamp(&signed_frame(&signer, k as u8)).unwrap();
             let stored = store.load().unwrap().unwrap();
-            assert!(last < stored + PERSIST_INTERVAL, "frame {k}: {last} vs {stored}");
+            assert!(
+                last < stored + PERSIST_INTERVAL,
+                "frame {k}: {last} vs {stored}"
+            );
         }
         drop(signer);
         // The clock goes back a day, as on a companion computer without RTC.
-        clock.0.store(t0 - 1_440 * PERSIST_INTERVAL, Ordering::Relaxed);
+        clock
+            .0
+            .store(t0 - 1_440 * PERSIST_INTERVAL, Ordering::Relaxed);
         let again = Signer::open(&signing(), clock, Some(store.clone())).unwrap();
         let first = frame_timestamp(&signed_frame(&again, 0)).unwrap();
         assert!(first > last, "{first} <= {last}");
