@@ -459,25 +459,19 @@ mod tests {
         let clock = Arc::new(Clock(AtomicU64::new(10 * PERSIST_INTERVAL)));
         let receiver = Signer::open(&signing(), clock.clone(), None).unwrap();
         clock.0.store(8 * PERSIST_INTERVAL, Ordering::Relaxed);
-        let behind = Signer::open(&signing(), clock.clone(), None).unwrap();
+        let behind = signed_frame(&Signer::open(&signing(), clock.clone(), None).unwrap(), 0);
         clock.0.store(20 * PERSIST_INTERVAL, Ordering::Relaxed);
-        let ahead = Signer::open(&signing(), clock.clone(), None).unwrap();
+        let ahead = signed_frame(&Signer::open(&signing(), clock.clone(), None).unwrap(), 0);
         clock.0.store(10 * PERSIST_INTERVAL, Ordering::Relaxed);
-        assert_eq!(
-            receiver.verify(&signed_frame(&behind, 0), true),
-            Verdict::Bad
-        );
-        assert_eq!(
-            receiver.verify(&signed_frame(&ahead, 0), true),
-            Verdict::Valid
-        );
+        assert_eq!(receiver.verify(&behind, true), Verdict::Bad);
+        assert_eq!(receiver.verify(&ahead, true), Verdict::Valid);
         assert!(receiver.next_timestamp() > 20 * PERSIST_INTERVAL);
     }
 
     #[test]
     fn the_store_is_written_at_open_and_once_a_minute_and_never_goes_back() {
         let store = temp_store("minute");
-        let t0 = 1_000 * PERSIST_INTERVAL;
+        let t0 = 100_000 * PERSIST_INTERVAL;
         let clock = Arc::new(Clock(AtomicU64::new(t0)));
         let signer = Signer::open(&signing(), clock.clone(), Some(store.clone())).unwrap();
         assert_eq!(store.load().unwrap(), Some(t0));
