@@ -143,6 +143,7 @@ fn solver_failure_keeps_the_best_safe_iterate() {
         let expect = match kind {
             FaultKind::SolverFailure => Interruption::SolverFailure,
             FaultKind::BudgetExpired => Interruption::Budget,
+            FaultKind::Crash => unreachable!("not among the kinds flown here"),
         };
         assert_eq!(report.interrupted, Some(expect));
         assert_eq!(report.status, SolveStatus::Feasible, "{report:?}");
