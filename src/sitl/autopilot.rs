@@ -106,12 +106,13 @@ const RECENT_SETPOINTS_KEPT: usize = 64;
 
 /// The mode PX4 takes for a `COM_OBL_RC_ACT` value, among those the
 /// simulator has: 0 Position mode (POSCTL), 3 Return (RTL), 5 Hold (AUTO
-/// LOITER); `None` for 1 Altitude, 2 Manual / Stabilized, 4 Land,
-/// 6 Terminate, 7 Disarm and anything else.
+/// LOITER), 4 Land (AUTO.LAND); `None` for 1 Altitude, 2 Manual /
+/// Stabilized, 6 Terminate, 7 Disarm and anything else.
 pub fn com_obl_rc_act(value: i32) -> Option<FlightMode> {
     match value {
         0 => Some(FlightMode::PositionHold),
         3 => Some(FlightMode::Rtl),
+        4 => Some(FlightMode::Land),
         5 => Some(FlightMode::Loiter),
         _ => None,
     }
@@ -745,7 +746,9 @@ impl Autopilot {
         self.orbit = None;
         match mode {
             FlightMode::Auto => self.plan_leg(),
-            FlightMode::Loiter | FlightMode::PositionHold => {
+            // LAND: stops here and stays (no altitude is simulated); only
+            // multicopters have it (see `modes`).
+            FlightMode::Loiter | FlightMode::PositionHold | FlightMode::Land => {
                 // A multicopter brakes and hovers here.
                 if !self.is_multicopter() {
                     self.orbit = Some(Orbit::from_here(&self.state, self.loiter_radius()));
@@ -889,6 +892,7 @@ impl Autopilot {
                     _ => Steer::BRAKE,
                 }
             }
+            FlightMode::Land => Steer::BRAKE,
             FlightMode::Loiter | FlightMode::PositionHold if self.is_multicopter() => {
                 match self.fly_to {
                     Some(f) => self.steer_to(f.target),
@@ -1350,7 +1354,7 @@ mod tests {
         assert_eq!(ap.longest_guided_silence_ms(200_000), 1_100);
         assert_eq!(com_obl_rc_act(0), Some(COM_OBL_RC_ACT_DEFAULT));
         assert_eq!(com_obl_rc_act(5), Some(FlightMode::Loiter));
-        assert_eq!(com_obl_rc_act(4), None);
+        assert_eq!(com_obl_rc_act(4), Some(FlightMode::Land));
     }
 
     #[test]

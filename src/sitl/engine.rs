@@ -36,6 +36,7 @@ use super::ground_station::{GROUND_STATION, GroundStationCommand};
 use super::lossy::{Direction, LinkModel, LinkReport, POSITION_REPEAT_PERIOD};
 use super::mission::MissionServer;
 use super::modes::{self, FlightMode};
+use super::outage::Schedule;
 use super::report::{ModeChangeBy, RunFacts, Sample, SitlReport, StopReason, Tally};
 use super::traffic::{ReportEffects, Traffic, TrafficError};
 use super::wire::{self, Outbox, Sender};
@@ -96,6 +97,8 @@ pub(super) struct Engine {
     /// Simulated time of the latest telemetry sent.
     pub sent: Option<u64>,
     pub tally: Tally,
+    /// Scheduled outages and reboot.
+    pub outages: Schedule,
     /// The uplink's faults, once the flight has started.
     up: Option<LinkModel>,
     faults_on: bool,
@@ -214,6 +217,7 @@ impl Engine {
             arrivals: 0,
             sent: None,
             tally: Tally::new(n, options.record_trajectory),
+            outages: Schedule::new(&options.outages, options.reboot_at_s),
             up,
             faults_on: false,
             inbox_held: Vec::new(),
@@ -291,6 +295,7 @@ impl Engine {
                 // log too: without it a replay of the log takes one step
                 // more than the log shows the daemon taking.
                 if let Some(boundary) = self.lockstep.waiting_for(t)
+                    && !self.outages.free_running(t)
                     && self.wait_for_tick(boundary, &mut stop).await == Woke::Deadline
                 {
                     self.lockstep.misses += 1;
@@ -301,7 +306,11 @@ impl Engine {
             // At the first instant the daemon's first step must be in by (a
             // simulated instant, whether or not its tick had to be waited for).
             let start_faults_now = faults_pending && self.lockstep.is_wait_point(t);
-            if let Some(boundary) = self.lockstep.waiting_for(t) {
+            if let Some(boundary) = self
+                .lockstep
+                .waiting_for(t)
+                .filter(|_| !self.outages.free_running(t))
+            {
                 let woke = self.wait_for_tick(boundary, &mut stop).await;
                 match woke {
                     Woke::Shutdown => break,
@@ -476,6 +485,9 @@ impl Engine {
     /// commands with their hold-back added to when they take effect) or held
     /// until the clock has passed its arrival by the latency.
     async fn receive(&mut self, frame: Received) {
+        if self.outages.link_down(self.sent.unwrap_or(0)) {
+            return;
+        }
         let Some(up) = self.up.as_mut().filter(|_| self.faults_on) else {
             return self.on_frame(frame).await;
         };
@@ -737,30 +749,38 @@ impl Engine {
 
     /// Everything sent about instant `t`.
     async fn telemetry(&mut self, t: u64) {
+        if self.outages.link_down(t) {
+            return;
+        }
         let own = self.own();
         let mut batch = self.traffic.reports(t);
         let s = self.autopilot.state();
+        let t_boot = self.outages.vehicle_ms(t);
         if t % 1000 == 0 {
             batch.push((own, self.own_heartbeat()));
             batch.push((own, self.mission_current()));
             match self.autopilot.guided_target(t) {
                 Some(GuidedTarget::Position(p)) => {
-                    if let Some(m) = wire::position_target_global(&self.frame, t, p) {
+                    if let Some(m) = wire::position_target_global(&self.frame, t_boot, p) {
                         batch.push((own, m));
                     }
                 }
                 Some(GuidedTarget::Velocity { speed, yaw_rate }) => {
                     batch.push((
                         own,
-                        wire::position_target_local(t, s.heading, speed, yaw_rate),
+                        wire::position_target_local(t_boot, s.heading, speed, yaw_rate),
                     ));
                 }
                 None => {}
             }
         }
         let (v, u) = (self.autopilot.speed(), self.autopilot.turn_rate());
-        batch.push((own, wire::attitude(t, &s, v, u)));
-        if let Some(m) = wire::global_position(&self.frame, t, &s, v) {
+        batch.push((own, wire::attitude(t_boot, &s, v, u)));
+        if self.outages.position_lost(t) {
+            self.out.send_all(batch).await;
+            return;
+        }
+        if let Some(m) = wire::global_position(&self.frame, t_boot, &s, v) {
             self.last_position = Some(m.clone());
             batch.push((own, m));
         }

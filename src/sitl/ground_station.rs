@@ -194,8 +194,9 @@ pub fn parse_mode(name: &str) -> Result<FlightMode, String> {
         "loiter" | "hold" => Ok(FlightMode::Loiter),
         "rtl" | "return" => Ok(FlightMode::Rtl),
         "posctl" | "position" => Ok(FlightMode::PositionHold),
+        "land" => Ok(FlightMode::Land),
         _ => Err(format!(
-            "'{name}' is not one of auto, guided, loiter, rtl, posctl"
+            "'{name}' is not one of auto, guided, loiter, rtl, posctl, land"
         )),
     }
 }

@@ -121,7 +121,8 @@ impl Engine {
     fn stamp(&self, claimed: Option<u32>) -> u64 {
         let sent = self.sent.unwrap_or(0);
         match claimed {
-            Some(ms) => u64::from(ms).min(sent),
+            // Claimed in the vehicle clock, which restarts at a reboot.
+            Some(ms) => (u64::from(ms) + self.outages.boot_ms(sent)).min(sent),
             None => self.lockstep.boundary_at(sent),
         }
     }
@@ -146,7 +147,8 @@ impl Engine {
                 self.lockstep.heard_daemon(self.sent);
             }
             MavMessage::NAMED_VALUE_FLOAT(m) if is_cas_tick(&r.message) => {
-                self.lockstep.tick(u64::from(m.time_boot_ms));
+                let boot = self.outages.boot_ms(self.sent.unwrap_or(0));
+                self.lockstep.tick(u64::from(m.time_boot_ms) + boot);
             }
             MavMessage::SET_POSITION_TARGET_LOCAL_NED(m)
                 if self.for_autopilot(m.target_system, m.target_component) =>
@@ -290,7 +292,9 @@ impl Engine {
             speed,
             yaw_rate,
             keepalive: self.lockstep.daemon_seen()
-                && !self.lockstep.on_boundary(u64::from(m.time_boot_ms)),
+                && !self
+                    .lockstep
+                    .on_boundary(u64::from(m.time_boot_ms) + self.outages.boot_ms(stamp_ms)),
         };
         if sp.keepalive && self.faults_on() {
             // Over a lossy link a keep-alive may be all that arrives of a

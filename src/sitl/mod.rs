@@ -112,7 +112,10 @@
 //!   clock is also held at 0 until the daemon has downloaded every mission,
 //!   the faults start once its first step is done, keep-alive setpoints
 //!   count at the next control boundary, and a setpoint steers for two
-//!   control periods after the stream was last heard.
+//!   control periods after the stream was last heard; `GUID_TIMEOUT` and
+//!   `COM_OF_LOSS_T` are counted one control period later for the same
+//!   reason (else a lost step setpoint would trip PX4's failsafe, where the
+//!   real one hears the keep-alives in time).
 //! - [`faults`]: intruders that turn harder than they declare, pursue the own
 //!   aircraft, or leave their declared route, while still announcing it; and
 //!   random crossing traffic arriving and leaving. With
@@ -144,6 +147,7 @@ mod inbox;
 pub mod lossy;
 mod mission;
 pub mod modes;
+pub mod outage;
 pub mod report;
 mod traffic;
 mod wire;
@@ -166,6 +170,7 @@ pub use self::ground_station::{
 };
 pub use self::lossy::{LinkFaults, LinkReport};
 pub use self::modes::FlightMode;
+pub use self::outage::{Outage, OutageKind};
 pub use self::report::{
     Engagement, IntruderReport, ModeChange, ModeChangeBy, Sample, SitlReport, StopReason,
 };
@@ -245,6 +250,11 @@ pub struct SitlOptions {
     /// Keep every tick's [`Sample`] in [`SitlReport::trajectory`] (off for
     /// long runs: an hour is 36 000 samples).
     pub record_trajectory: bool,
+    /// Link and position outages at scheduled times ([`outage`]); empty: none.
+    pub outages: Vec<Outage>,
+    /// Simulated second at which the autopilot reboots: `time_boot_ms`
+    /// restarts from 0, the mode stays ([`outage`]); `None`: never.
+    pub reboot_at_s: Option<f64>,
 }
 
 impl SitlOptions {
@@ -275,6 +285,8 @@ impl SitlOptions {
             traffic_generator: None,
             loop_mission: false,
             record_trajectory: true,
+            outages: Vec::new(),
+            reboot_at_s: None,
         }
     }
 }
@@ -347,6 +359,8 @@ impl SitlOptions {
         {
             return Err(bad("px4_offboard_loss_mode", "not a PX4 mode".into()));
         }
+        outage::Schedule::check(&self.outages, self.reboot_at_s)
+            .map_err(|(name, reason)| bad(name, reason))?;
         if self.lockstep_grace.is_zero() {
             return Err(bad("lockstep_grace", "must be positive".into()));
         }

@@ -14,6 +14,7 @@
 //! | [`FlightMode::Loiter`] | LOITER 5 | LOITER 12 | LOITER (4, 3) |
 //! | [`FlightMode::Rtl`] | RTL 6 | RTL 11 | RTL (4, 5) |
 //! | [`FlightMode::PositionHold`] | — | — | POSCTL (3, 0) |
+//! | [`FlightMode::Land`] | LAND 9 | — | AUTO.LAND (4, 6) |
 //!
 //! PX4 packs its modes as `custom_mode = (main << 16) | (sub << 24)`.
 
@@ -36,6 +37,10 @@ pub enum FlightMode {
     Rtl,
     /// PX4 POSCTL with centred sticks: circles like [`FlightMode::Loiter`].
     PositionHold,
+    /// Lands where it is: the simulator stops the aircraft and it stays
+    /// (there is no altitude); a multicopter's only (ArduPlane has no LAND
+    /// mode, only a landing sequence of its mission).
+    Land,
 }
 
 /// PX4 main mode numbers (`PX4_CUSTOM_MAIN_MODE_*`).
@@ -46,6 +51,7 @@ mod px4 {
     pub const SUB_LOITER: u32 = 3;
     pub const SUB_MISSION: u32 = 4;
     pub const SUB_RTL: u32 = 5;
+    pub const SUB_LAND: u32 = 6;
 
     pub const fn pack(main: u32, sub: u32) -> u32 {
         (main << 16) | (sub << 24)
@@ -62,6 +68,7 @@ pub fn custom_mode(autopilot: Autopilot, mode: FlightMode) -> Option<u32> {
             Guided => Some(4),
             Loiter => Some(5),
             Rtl => Some(6),
+            Land => Some(9),
             PositionHold => None,
         },
         Autopilot::ArdupilotPlane => match mode {
@@ -69,7 +76,7 @@ pub fn custom_mode(autopilot: Autopilot, mode: FlightMode) -> Option<u32> {
             Guided => Some(15),
             Loiter => Some(12),
             Rtl => Some(11),
-            PositionHold => None,
+            PositionHold | Land => None,
         },
         Autopilot::Px4 => Some(match mode {
             Auto => px4::pack(px4::MAIN_AUTO, px4::SUB_MISSION),
@@ -77,6 +84,7 @@ pub fn custom_mode(autopilot: Autopilot, mode: FlightMode) -> Option<u32> {
             Loiter => px4::pack(px4::MAIN_AUTO, px4::SUB_LOITER),
             Rtl => px4::pack(px4::MAIN_AUTO, px4::SUB_RTL),
             PositionHold => px4::pack(px4::MAIN_POSCTL, 0),
+            Land => px4::pack(px4::MAIN_AUTO, px4::SUB_LAND),
         }),
     }
 }
@@ -96,10 +104,11 @@ pub fn mode_from_custom(autopilot: Autopilot, custom: u32) -> Option<FlightMode>
             (px4::MAIN_AUTO, px4::SUB_MISSION) => Some(Auto),
             (px4::MAIN_AUTO, px4::SUB_LOITER) => Some(Loiter),
             (px4::MAIN_AUTO, px4::SUB_RTL) => Some(Rtl),
+            (px4::MAIN_AUTO, px4::SUB_LAND) => Some(Land),
             _ => None,
         };
     }
-    [Auto, Guided, Loiter, Rtl]
+    [Auto, Guided, Loiter, Rtl, Land]
         .into_iter()
         .find(|m| custom_mode(autopilot, *m) == Some(custom))
 }
@@ -137,6 +146,7 @@ pub fn mode_name(autopilot: Autopilot, mode: FlightMode) -> &'static str {
         (_, Loiter) => "LOITER",
         (_, Rtl) => "RTL",
         (_, PositionHold) => "POSCTL",
+        (_, Land) => "LAND",
     }
 }
 
@@ -188,6 +198,7 @@ mod tests {
                 FlightMode::Loiter,
                 FlightMode::Rtl,
                 FlightMode::PositionHold,
+                FlightMode::Land,
             ] {
                 if let Some(c) = custom_mode(ap, mode) {
                     assert_eq!(mode_from_custom(ap, c), Some(mode), "{ap} {mode:?}");
@@ -213,6 +224,9 @@ mod tests {
             custom_from_command(Autopilot::ArdupilotCopter, 4.5, 0.0),
             None
         );
+        assert_eq!(custom_mode(Autopilot::ArdupilotCopter, Land), Some(9));
+        assert_eq!(custom_mode(Autopilot::Px4, Land), Some(0x0604_0000));
+        assert_eq!(custom_mode(Autopilot::ArdupilotPlane, Land), None);
         assert_eq!(waypoint_seq(Autopilot::ArdupilotCopter, 0), 1);
         assert_eq!(waypoint_index(Autopilot::ArdupilotCopter, 0, 3), None);
         assert_eq!(waypoint_index(Autopilot::Px4, 2, 3), Some(2));
