@@ -145,6 +145,9 @@ pub struct SolverFault {
     pub fault: Fault,
     /// Which solves: those whose number is a multiple of this (>= 1).
     pub every: u64,
+    /// No solve before this one is hit (0: from the first), so that a fault
+    /// can strike an engagement already under way.
+    pub from: u64,
 }
 
 /// Runs the daemon on `config.link.connect` until `shutdown` completes.
@@ -620,7 +623,7 @@ impl Shell {
         if let Some(f) = self.options.solver_fault
             && request.solve
         {
-            let hit = self.solves_started % f.every.max(1) == 0;
+            let hit = self.solves_started >= f.from && self.solves_started % f.every.max(1) == 0;
             controller.mpc_mut().settings_mut().fault = hit.then_some(f.fault);
         }
         if request.solve {

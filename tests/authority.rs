@@ -30,10 +30,11 @@ use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
 use intentcas::config::{Autopilot, Config, FailureAction};
-use intentcas::daemon::{self, RunOptions};
+use intentcas::daemon::{self, RunOptions, SolverFault};
 use intentcas::link::dialect::{MavCmd, MavSeverity};
 use intentcas::link::{Link, MavMessage};
 use intentcas::model::Point;
+use intentcas::mpc::{Fault, FaultKind};
 use intentcas::sitl::{
     FlightMode, GroundStation, ModeChangeBy, Outage, OutageKind, Sitl, SitlOptions, SitlReport,
 };
@@ -292,6 +293,8 @@ enum FaultCase {
     Reboot,
     /// The daemon's shutdown future completes at about `FAULT_S`.
     Shutdown,
+    /// Every solve from about `FAULT_S` on dies (its thread panics): no plan.
+    SolverCrash,
 }
 
 /// One failsafe run at speed-up 1; the simulator's report and how long it
@@ -304,7 +307,21 @@ async fn with_fault(
 ) -> SitlReport {
     let mut c = config(name, autopilot);
     c.guidance.on_failure = on_failure;
-    let run = RunOptions::default();
+    let run = match fault {
+        // A solve runs at every 1 s step from the first (the intruder is
+        // heard from the start): solve number FAULT_S is at about FAULT_S.
+        FaultCase::SolverCrash => RunOptions {
+            solver_fault: Some(SolverFault {
+                fault: Fault {
+                    after_qps: 0,
+                    kind: FaultKind::Crash,
+                },
+                every: 1,
+                from: FAULT_S as u64,
+            }),
+        },
+        _ => RunOptions::default(),
+    };
     let mut until_s = FAULT_S + AFTER_S;
     let link = Link::open(
         &c.link.connect,
@@ -328,7 +345,7 @@ async fn with_fault(
             o.outages = vec![Outage::new(OutageKind::Position, FAULT_S, FAULT_S + s)]
         }
         FaultCase::Reboot => o.reboot_at_s = Some(FAULT_S),
-        FaultCase::Shutdown => {}
+        FaultCase::Shutdown | FaultCase::SolverCrash => {}
     }
     if let FaultCase::Link(s) | FaultCase::Position(s) = fault {
         until_s += s;
@@ -380,7 +397,8 @@ fn assert_failsafe(
     let log = changes(s);
     // A shutdown or kill is timed on the wall clock, which runs a little
     // ahead of the simulator's (it starts once the daemon is heard).
-    let from_s = if fault == FaultCase::Shutdown {
+    // The solver fault is counted in solves, about one a second.
+    let from_s = if matches!(fault, FaultCase::Shutdown | FaultCase::SolverCrash) {
         FAULT_S - 2.0
     } else {
         FAULT_S
@@ -440,12 +458,20 @@ fn assert_failsafe(
 async fn every_failsafe_path_hands_an_arducopter_to_its_mission() {
     let ap = Autopilot::ArdupilotCopter;
     let resume = FailureAction::Resume;
-    let (link, position, reboot, shutdown, land) = tokio::join!(
+    let (link, position, reboot, shutdown, land, crash) = tokio::join!(
         with_fault("c-link", ap, FaultCase::Link(6.0), resume),
         with_fault("c-position", ap, FaultCase::Position(8.0), resume),
         with_fault("c-reboot", ap, FaultCase::Reboot, resume),
         with_fault("c-shutdown", ap, FaultCase::Shutdown, resume),
         with_fault("c-land", ap, FaultCase::Position(8.0), FailureAction::Land),
+        with_fault("c-crash", ap, FaultCase::SolverCrash, resume),
+    );
+    assert_failsafe(
+        "copter solver crash",
+        FaultCase::SolverCrash,
+        &crash,
+        FlightMode::Auto,
+        ModeChangeBy::Daemon,
     );
     let d = ModeChangeBy::Daemon;
     assert_failsafe(
@@ -503,12 +529,18 @@ async fn px4_and_arduplane_failsafes_end_out_of_the_guided_mode() {
         run("plane link", Plane, FaultCase::Link(6.0)),
         run("plane position", Plane, FaultCase::Position(8.0)),
         run("plane shutdown", Plane, FaultCase::Shutdown),
+        run("px4 reboot", Px4, FaultCase::Reboot),
+        run("px4 solver crash", Px4, FaultCase::SolverCrash),
+        run("plane reboot", Plane, FaultCase::Reboot),
+        run("plane solver crash", Plane, FaultCase::SolverCrash),
     );
     // PX4 leaves OFFBOARD by itself COM_OF_LOSS_T (1 s) after the last
     // setpoint, for COM_OBL_RC_ACT (default 0, Position mode) when the link
     // or the positions fail; the daemon's failsafe then puts it in
     // on_failure's mode (MISSION): `assert_failsafe` allows that order.
-    for (what, fault, s) in [done.0, done.1, done.2, done.3, done.4, done.5] {
+    for (what, fault, s) in [
+        done.0, done.1, done.2, done.3, done.4, done.5, done.6, done.7, done.8, done.9,
+    ] {
         assert_failsafe(what, fault, &s, FlightMode::Auto, ModeChangeBy::Daemon);
     }
 }

@@ -244,6 +244,7 @@ async fn solver_trouble(
         solver_fault: Some(SolverFault {
             fault: Fault { after_qps, kind },
             every,
+            from: 0,
         }),
     };
     fly(builtin("paper-crossing"), Vec::new(), run).await
