@@ -301,6 +301,10 @@ pub struct Guidance {
     /// heartbeat decides (why, for the log).
     recovering: Option<String>,
     last_text: Vec<(TextKind, u64)>,
+    /// Vehicle time of the newest autopilot status looked at: a step's
+    /// snapshot, taken before its solve, may hold an older one than a
+    /// heartbeat seen meanwhile, and must not undo what that one showed.
+    status_seen_ms: Option<u64>,
 }
 
 impl Guidance {
@@ -326,6 +330,7 @@ impl Guidance {
             failsafe: None,
             recovering: None,
             last_text: Vec::new(),
+            status_seen_ms: None,
         }
     }
 
@@ -487,7 +492,11 @@ impl Guidance {
             info!("guidance: the conflict we stood down from has cleared");
             self.latched = false;
         }
-        if let Some(status) = snapshot.autopilot {
+        if let Some(status) = snapshot.autopilot
+            && self
+                .status_seen_ms
+                .is_none_or(|seen| status.heard_ms >= seen)
+        {
             self.check_authority(&status, t_ms, &mut out);
         }
         match self.phase {
@@ -546,6 +555,10 @@ impl Guidance {
     }
 
     fn check_authority(&mut self, status: &AutopilotStatus, t_ms: u64, out: &mut Vec<MavMessage>) {
+        self.status_seen_ms = Some(
+            self.status_seen_ms
+                .map_or(status.heard_ms, |s| s.max(status.heard_ms)),
+        );
         let mode = flavour::mode_of(self.flavour, status.custom_mode);
         let name = flavour::mode_name(self.flavour, mode);
         match self.phase {

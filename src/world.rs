@@ -34,7 +34,10 @@
 //! believed only after a series of them agree), or change the autopilot's
 //! mode or armed state as the world shows it (two heartbeats in a row must
 //! agree): so no one message stands the daemon down or keeps it from
-//! engaging.
+//! engaging. The price: a pilot's mode change is seen one heartbeat (1 s at
+//! the autopilots' 1 Hz) after the first heartbeat that shows it, and the
+//! first message after a reboot or a silence of more than
+//! [`MAX_CLOCK_STEP_MS`] is refused.
 //!
 //! Units and frames: the local NED plane of [`crate::geo::LocalFrame`] around
 //! the first own position heard (or `HOME_POSITION` when it comes first; the
@@ -248,6 +251,9 @@ pub struct WorldCounters {
     /// Autopilot heartbeats that showed a change no next heartbeat
     /// confirmed, ignored.
     pub lone_heartbeats: u64,
+    /// Autopilot heartbeats older than a frame already heard (by sequence
+    /// number: reordered or duplicated), whose mode was not believed.
+    pub stale_heartbeats: u64,
     /// Tracks dropped for age.
     pub expired_tracks: u64,
     /// Most tracks held at once.
@@ -267,6 +273,8 @@ pub struct World {
     /// A heartbeat that differs from `autopilot`, waiting for the next to
     /// confirm it.
     autopilot_pending: Option<AutopilotStatus>,
+    /// The newest frame sequence number heard from the autopilot.
+    autopilot_seq: Option<u8>,
     lone_logged_ms: Option<u64>,
     clock: VehicleClock,
     mission: Option<Mission>,
@@ -291,6 +299,7 @@ impl World {
             attitude: None,
             autopilot: None,
             autopilot_pending: None,
+            autopilot_seq: None,
             lone_logged_ms: None,
             clock: VehicleClock::default(),
             mission: None,
@@ -451,6 +460,21 @@ impl World {
             .ok()
             .filter(|&s| u32::from(s) != ap_system && s != me.system_id && s != 0);
         let source_ok = self.settings.traffic.accepts(sender, from);
+        // A heartbeat carries no time: the frame's sequence number tells a
+        // late (reordered) or duplicated one from a new one, which matters
+        // because two heartbeats in a row change the mode we believe.
+        // A repeat of the newest number (a duplicated datagram) is not told
+        // apart: it may confirm a change one heartbeat early.
+        let stale_heartbeat = from_autopilot && {
+            let seq = header.sequence;
+            let stale = self
+                .autopilot_seq
+                .is_some_and(|last| seq.wrapping_sub(last) >= 128);
+            if !stale {
+                self.autopilot_seq = Some(seq);
+            }
+            stale && matches!(message, MavMessage::HEARTBEAT(_))
+        };
         let result = match message {
             MavMessage::GLOBAL_POSITION_INT(d) if from_autopilot => {
                 self.own_position(d, &mut applied)
@@ -470,14 +494,19 @@ impl World {
             MavMessage::ATTITUDE(d) if from_autopilot => {
                 let t = u64::from(d.time_boot_ms);
                 plausibility::yaw(d.yaw).and_then(|yaw| {
-                    let verdict = self.judge_clock(t)?;
+                    let verdict = self.judge_clock(t, clock::Clocked::Attitude)?;
                     self.commit_clock(t, verdict, &mut applied);
                     self.attitude = Some((yaw, t));
                     Ok(())
                 })
             }
             MavMessage::HEARTBEAT(d) if from_autopilot => {
-                self.autopilot_heartbeat(d, now_ms);
+                // Still a sign of life; only its mode is not believed.
+                if stale_heartbeat {
+                    self.counters.stale_heartbeats += 1;
+                } else {
+                    self.autopilot_heartbeat(d, now_ms);
+                }
                 applied.autopilot_heartbeat = true;
                 Ok(())
             }

@@ -972,3 +972,37 @@ fn disabled_never_engages_and_hands_back_if_in_control() {
     );
     assert_eq!(mode_param(&out), Some(4.0));
 }
+
+#[test]
+fn a_steps_older_snapshot_does_not_undo_a_newer_heartbeat() {
+    // The step's snapshot is taken before its solve; the heartbeat that
+    // shows GUIDED may be heard while it runs. Found over a lossy link: the
+    // daemon stood down from its own engagement 0.5 s after OFFBOARD showed.
+    let copter = Autopilot::ArdupilotCopter;
+    let d = turning_decision();
+    let mut g = Guidance::new(settings());
+    g.on_control_step(
+        &snapshot(0, copter, mission_mode(copter)),
+        Some(&d),
+        &conflict_assessment(),
+        0,
+    );
+    let mut guided = autopilot(copter, guided_mode(copter), true);
+    guided.heard_ms = 1500;
+    g.on_heartbeat(&guided, copter, Default::default(), 1500);
+    assert_eq!(g.phase(), Phase::Engaged);
+    let mut stale = snapshot(2000, copter, mission_mode(copter));
+    if let Some(a) = stale.autopilot.as_mut() {
+        a.heard_ms = 1000;
+    }
+    let out = g.on_control_step(&stale, Some(&d), &conflict_assessment(), 2000);
+    assert_eq!(g.phase(), Phase::Engaged, "no stand-down on an old status");
+    assert_eq!(setpoints(&out).len(), 1);
+    // A newer status in a snapshot still counts.
+    let mut pilot = snapshot(3000, copter, mission_mode(copter));
+    if let Some(a) = pilot.autopilot.as_mut() {
+        a.heard_ms = 2500;
+    }
+    g.on_control_step(&pilot, Some(&d), &conflict_assessment(), 3000);
+    assert_eq!(g.phase(), Phase::Monitoring);
+}

@@ -60,6 +60,15 @@ fn show(what: &str, s: &SitlReport, d: &DaemonReport, wall: Duration) {
         link.down.held_back + link.up.held_back,
         wall.as_secs_f64(),
     );
+    let modes: Vec<String> = s
+        .mode_changes
+        .iter()
+        .map(|m| format!("{:.1} s {} by {:?}", m.t_s, m.mode, m.by))
+        .collect();
+    eprintln!(
+        "{what}: modes {modes:?}; longest guided silence {} ms",
+        s.longest_guided_without_setpoints_ms
+    );
 }
 
 fn assert_flown_safely(what: &str, s: &SitlReport) {

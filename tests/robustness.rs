@@ -915,7 +915,18 @@ fn commands_addressed_to_the_daemon_change_nothing_it_does() {
                             | MavMessage::MISSION_ITEM_INT(_)
                             | MavMessage::MISSION_CLEAR_ALL(_)
                     );
-                    if target == me || !mission {
+                    // A command to every component of our system reaches
+                    // the autopilot too: that is a station taking it over,
+                    // and the daemon rightly stands down
+                    // (`tests/daemon_guidance.rs`, `tests/authority.rs`).
+                    let takes_over = target == (me.0, 0)
+                        && matches!(
+                            m,
+                            MavMessage::COMMAND_LONG(_)
+                                | MavMessage::COMMAND_INT(_)
+                                | MavMessage::SET_MODE(_)
+                        );
+                    if target == me || !(mission || takes_over) {
                         f.deliver(from, m);
                     }
                 }

@@ -7,11 +7,13 @@
 //! nothing) to [`MAX_CLOCK_STEP_MS`] ahead is on the clock. Anything else is
 //! a *jump*, refused and held as a candidate; the jump is believed only when
 //! the next autopilot message off the clock is on the candidate's (newer
-//! than it, by at most [`MAX_CLOCK_STEP_MS`]): then a jump back is a reboot
-//! and a jump forward the end of a long silence. A message on the old clock
-//! in between drops the candidate. So no single message, however far off,
-//! resets or moves the clock, and a reboot or a radio outage costs one
-//! message.
+//! than it by at most [`MAX_CLOCK_STEP_MS`], or another message of the same
+//! instant: the autopilots send `ATTITUDE` and `GLOBAL_POSITION_INT` of one
+//! loop with one `time_boot_ms`): then a jump back is a reboot and a jump
+//! forward the end of a long silence. A message on the old clock in between
+//! drops the candidate; a repeat of the candidate (a duplicated datagram)
+//! confirms nothing. So no single message, however far off, resets or moves
+//! the clock, and a reboot or a radio outage costs one message.
 //!
 //! A time between [`CLOCK_RESET_BACKWARDS_MS`] and [`LATE_DATAGRAM_MAX_MS`]
 //! behind is *late*: a radio that retried, a router's queue (a real
@@ -47,6 +49,15 @@ pub const LATE_DATAGRAM_MAX_MS: u64 = 10_000;
 /// that the next message must confirm (see the [module documentation](self)
 /// for the value), ms.
 pub const MAX_CLOCK_STEP_MS: u64 = 2_000;
+
+/// Which of the autopilot's clocked messages a time comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Clocked {
+    /// `GLOBAL_POSITION_INT`.
+    Position,
+    /// `ATTITUDE`.
+    Attitude,
+}
 
 /// What one autopilot message's time is to the clock.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -85,7 +96,7 @@ impl ClockVerdict {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct VehicleClock {
     now: Option<u64>,
-    candidate: Option<u64>,
+    candidate: Option<(u64, Clocked)>,
 }
 
 impl VehicleClock {
@@ -96,13 +107,13 @@ impl VehicleClock {
 
     /// The time of the last jump refused and not yet confirmed or dropped.
     pub fn candidate(&self) -> Option<u64> {
-        self.candidate
+        self.candidate.map(|(t, _)| t)
     }
 
-    /// Judges the time `t` of an autopilot message. The candidate is kept
-    /// or dropped here; the clock itself moves only with
+    /// Judges the time `t` of an autopilot message of kind `kind`. The
+    /// candidate is kept or dropped here; the clock itself moves only with
     /// [`VehicleClock::commit`], when the caller takes the message.
-    pub fn judge(&mut self, t: u64) -> ClockVerdict {
+    pub fn judge(&mut self, t: u64, kind: Clocked) -> ClockVerdict {
         let Some(now) = self.now else {
             return ClockVerdict::Start;
         };
@@ -111,8 +122,8 @@ impl VehicleClock {
             self.candidate = None;
             return ClockVerdict::Normal;
         }
-        if let Some(c) = self.candidate
-            && t > c
+        if let Some((c, c_kind)) = self.candidate
+            && (t > c || (t == c && kind != c_kind))
             && t - c <= MAX_CLOCK_STEP_MS
         {
             self.candidate = None;
@@ -125,7 +136,7 @@ impl VehicleClock {
         if t < now && now - t <= LATE_DATAGRAM_MAX_MS {
             return ClockVerdict::Late;
         }
-        self.candidate = Some(t);
+        self.candidate = Some((t, kind));
         ClockVerdict::Jump
     }
 
@@ -150,9 +161,11 @@ impl VehicleClock {
 mod tests {
     use super::*;
 
+    use Clocked::{Attitude, Position};
+
     fn clock_at(t: u64) -> VehicleClock {
         let mut c = VehicleClock::default();
-        let v = c.judge(t);
+        let v = c.judge(t, Position);
         assert_eq!(v, ClockVerdict::Start);
         assert!(c.commit(t, v));
         c
@@ -160,7 +173,11 @@ mod tests {
 
     /// Judges and, when taken, commits: what the world does.
     fn feed(c: &mut VehicleClock, t: u64) -> ClockVerdict {
-        let v = c.judge(t);
+        feed_kind(c, t, Position)
+    }
+
+    fn feed_kind(c: &mut VehicleClock, t: u64, kind: Clocked) -> ClockVerdict {
+        let v = c.judge(t, kind);
         if v.accepted() {
             c.commit(t, v);
         }
@@ -192,6 +209,19 @@ mod tests {
         assert_eq!(feed(&mut c, 0x7FFF_FFFF), ClockVerdict::Jump);
         assert_eq!(feed(&mut c, 0x7FFF_FFFF), ClockVerdict::Jump);
         assert_eq!(c.now(), Some(10_100));
+    }
+
+    #[test]
+    fn the_other_message_of_the_same_instant_confirms_a_jump() {
+        let mut c = clock_at(300_000);
+        // The first loop after a reboot: ATTITUDE, then GLOBAL_POSITION_INT,
+        // with one time_boot_ms.
+        assert_eq!(feed_kind(&mut c, 3_000, Attitude), ClockVerdict::Jump);
+        assert_eq!(
+            feed_kind(&mut c, 3_000, Position),
+            ClockVerdict::Rebooted { from_ms: 300_000 }
+        );
+        assert_eq!(c.now(), Some(3_000));
     }
 
     #[test]

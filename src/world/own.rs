@@ -11,7 +11,7 @@ use crate::link::dialect::{GLOBAL_POSITION_INT_DATA, HEARTBEAT_DATA};
 use crate::model::{Point, Vector};
 
 use super::autopilot::{AutopilotStatus, TrafficSystem, is_aircraft, status_of};
-use super::clock::ClockVerdict;
+use super::clock::{ClockVerdict, Clocked};
 use super::plausibility::{REJECT_LOG_INTERVAL_MS, Rejection, heading_cdeg, latitude, longitude};
 use super::traffic::JUMP_SLACK_M;
 use super::{
@@ -23,8 +23,8 @@ impl World {
     /// Judges the time of a message on the autopilot's clock (see
     /// [`super::clock`]): a jump not yet confirmed is refused, and so is a
     /// late datagram.
-    pub(super) fn judge_clock(&mut self, t: u64) -> Result<ClockVerdict, Rejection> {
-        match self.clock.judge(t) {
+    pub(super) fn judge_clock(&mut self, t: u64, kind: Clocked) -> Result<ClockVerdict, Rejection> {
+        match self.clock.judge(t, kind) {
             ClockVerdict::Jump => Err(Rejection::ClockJump),
             ClockVerdict::Late => Err(Rejection::OutOfOrder),
             verdict => Ok(verdict),
@@ -44,6 +44,8 @@ impl World {
                     "world: the vehicle clock went back from {from_ms} ms to {t} ms and the next message agrees: the autopilot rebooted; starting over"
                 );
                 self.counters.clock_resets += 1;
+                // A rebooted autopilot numbers its frames from 0 again.
+                self.autopilot_seq = None;
                 self.traffic.clear();
                 self.own = None;
                 self.own_jumps.clear();
@@ -115,7 +117,7 @@ impl World {
         if speed > self.settings.traffic.speed_ceiling_mps {
             return Err(Rejection::Speed);
         }
-        let verdict = self.judge_clock(t)?;
+        let verdict = self.judge_clock(t, Clocked::Position)?;
         let confirmed_jump = matches!(
             verdict,
             ClockVerdict::Rebooted { .. } | ClockVerdict::Resumed { .. }

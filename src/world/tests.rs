@@ -507,3 +507,39 @@ fn downloads_at_once_beyond_the_total_take_what_is_left_or_wait() {
     assert_eq!(m.items_held(), 1_000);
     assert!(v.most_held <= 1_000);
 }
+
+#[test]
+fn a_reordered_older_heartbeat_changes_no_mode() {
+    use crate::link::dialect::{HEARTBEAT_DATA, MavAutopilot, MavModeFlag, MavState, MavType};
+    let hb = |mode: u32| {
+        MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: mode,
+            mavtype: MavType::MAV_TYPE_QUADROTOR,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+            base_mode: MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED
+                | MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            system_status: MavState::MAV_STATE_ACTIVE,
+            mavlink_version: 3,
+        })
+    };
+    let h = |sequence: u8| MavHeader {
+        system_id: 1,
+        component_id: 1,
+        sequence,
+    };
+    let mut w = World::new(WorldSettings::from_config(&Config::default()));
+    w.apply(&h(10), &hb(3), 0);
+    w.apply(&h(11), &hb(4), 1000);
+    w.apply(&h(12), &hb(4), 2000);
+    assert_eq!(w.autopilot().map(|a| a.custom_mode), Some(4));
+    // Two late copies of the AUTO heartbeat (sequence 10, behind 12).
+    w.apply(&h(10), &hb(3), 2100);
+    w.apply(&h(10), &hb(3), 2200);
+    assert_eq!(w.autopilot().map(|a| a.custom_mode), Some(4));
+    assert_eq!(w.counters().stale_heartbeats, 2);
+    // Numbers wrap: 100, 200, 255, then 0 is newer.
+    for (i, seq) in [100u8, 200, 255, 0].into_iter().enumerate() {
+        w.apply(&h(seq), &hb(4), 3000 + 1000 * i as u64);
+    }
+    assert_eq!(w.counters().stale_heartbeats, 2);
+}

@@ -510,6 +510,12 @@ pub fn check_sent(config: &Config, m: &MavMessage) {
             assert_eq!(d.name.to_str().unwrap_or_default(), CAS_TICK);
             assert!(d.value.is_finite());
         }
+        // Words for the ground station on engage, stand-down, hand-back and
+        // failsafe, and the answers of our own parameter server.
+        MavMessage::STATUSTEXT(t) => {
+            assert!(!t.text.to_str().unwrap_or_default().is_empty(), "{t:?}");
+        }
+        MavMessage::PARAM_VALUE(p) => assert!(p.param_value.is_finite(), "{p:?}"),
         // The mission client reads missions; it never writes one.
         MavMessage::MISSION_REQUEST_LIST(_)
         | MavMessage::MISSION_REQUEST_INT(_)
