@@ -574,9 +574,32 @@ impl Drop for Reaper {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_killed_daemon_restarted_hands_the_copter_to_the_failsafe() {
-    let ap = Autopilot::ArdupilotCopter;
-    let dir = temp_dir("sigkill");
+async fn a_killed_daemon_restarted_hands_the_aircraft_to_the_failsafe() {
+    let (copter, px4, plane) = tokio::join!(
+        killed_and_restarted(Autopilot::ArdupilotCopter),
+        killed_and_restarted(Autopilot::Px4),
+        killed_and_restarted(Autopilot::ArdupilotPlane),
+    );
+    for (what, s) in [
+        ("copter SIGKILL", copter),
+        ("px4 SIGKILL", px4),
+        ("plane SIGKILL", plane),
+    ] {
+        assert_failsafe(
+            what,
+            FaultCase::Shutdown,
+            &s,
+            FlightMode::Auto,
+            ModeChangeBy::Daemon,
+        );
+    }
+}
+
+/// The daemon binary SIGKILLed about `FAULT_S` into a flight of `ap` and
+/// started again on the same state directory; the simulator's report.
+async fn killed_and_restarted(ap: Autopilot) -> SitlReport {
+    let name = format!("sigkill-{ap}");
+    let dir = temp_dir(&name);
     let sim = Sitl::bind(SitlOptions {
         autopilot: ap,
         wait_for_daemon: Some(Duration::from_secs(20)),
@@ -587,7 +610,7 @@ async fn a_killed_daemon_restarted_hands_the_copter_to_the_failsafe() {
     .await
     .expect("the simulator binds");
     let port = sim.local_addr().expect("bound").port();
-    let mut c = config("sigkill-state", ap);
+    let mut c = config(&format!("{name}-state"), ap);
     c.link.connect = format!("udpout:127.0.0.1:{port}");
     let file = dir.join("intentcas.toml");
     std::fs::write(&file, toml::to_string(&c).expect("the config serialises")).expect("config");
@@ -607,12 +630,5 @@ async fn a_killed_daemon_restarted_hands_the_copter_to_the_failsafe() {
     };
     let (report, second) = tokio::join!(sim.run(std::future::pending::<()>()), killer);
     drop(second);
-    let s = report.expect("the simulator ran");
-    assert_failsafe(
-        "copter SIGKILL",
-        FaultCase::Shutdown,
-        &s,
-        FlightMode::Auto,
-        ModeChangeBy::Daemon,
-    );
+    report.expect("the simulator ran")
 }
