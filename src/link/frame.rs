@@ -369,29 +369,28 @@ struct PayloadBounds {
     v1_len: u8,
 }
 
-/// The payload bounds of every message the dialect defines, computed once.
+/// The payload bounds of every message the dialect defines, computed once
+/// into a table indexed by message id (one load per candidate: the split
+/// asks at every magic byte).
 fn payload_bounds(message_id: u32) -> Option<PayloadBounds> {
-    use std::collections::HashMap;
     use std::sync::OnceLock;
-    static TABLE: OnceLock<HashMap<u32, PayloadBounds>> = OnceLock::new();
+    static TABLE: OnceLock<Vec<Option<PayloadBounds>>> = OnceLock::new();
     let table = TABLE.get_or_init(|| {
         // Every id the dialect defines is below 2^16 (the largest in
         // ardupilotmega is in the 50 000s); ids above are unknown.
         (0..=u32::from(u16::MAX))
-            .filter_map(|id| {
+            .map(|id| {
                 let message = MavMessage::default_message_from_id(id)?;
                 let mut buf = [0u8; u8::MAX as usize];
                 let v1_len = message.ser(MavlinkVersion::V1, &mut buf);
-                Some((
-                    id,
-                    PayloadBounds {
-                        v1_len: u8::try_from(v1_len).unwrap_or(u8::MAX),
-                    },
-                ))
+                Some(PayloadBounds {
+                    v1_len: u8::try_from(v1_len).unwrap_or(u8::MAX),
+                })
             })
             .collect()
     });
-    table.get(&message_id).copied()
+    let index = usize::try_from(message_id).ok()?;
+    table.get(index).copied().flatten()
 }
 
 #[cfg(test)]
@@ -572,6 +571,17 @@ mod tests {
         };
         assert_eq!(layout.payload_len, 1);
         assert!(plausible(&layout));
+    }
+
+    #[test]
+    fn the_bounds_table_knows_exactly_the_dialects_ids() {
+        for id in 0..=u32::from(u16::MAX) {
+            assert_eq!(payload_bounds(id).is_some(), is_known(id), "id {id}");
+        }
+        for id in [0x1_0000, 0x12_3456, 0xFF_FFFF] {
+            assert!(!is_known(id) && payload_bounds(id).is_none());
+        }
+        assert_eq!(payload_bounds(0).map(|b| b.v1_len), Some(9));
     }
 
     #[test]
