@@ -795,20 +795,15 @@ impl Shell {
 
     /// Why the stream stopped, for the log and the ground station.
     fn why_quiet(&self, quiet_s: f64) -> String {
-        let lost = self.watch.link.is_lost();
-        let heartbeats = self
-            .last_position
-            .is_some_and(|(_, at)| at.elapsed() < LINK_LOSS_TIMEOUT);
-        if lost && !heartbeats && self.watch.link.heartbeat_ever() {
-            format!("no position for {quiet_s:.1} s")
-        } else if lost {
-            format!("link lost for {quiet_s:.1} s")
-        } else if self.solve.is_some() {
-            format!("the solver is {quiet_s:.1} s late")
-        } else if self.solver_failing {
-            "the solver finds no plan".to_owned()
-        } else {
-            format!("no setpoint for {quiet_s:.1} s")
+        // The stream usually gives up before the link watch calls the link
+        // lost, so look at what has been heard while it was quiet.
+        let now_s = self.watch.seconds(Instant::now());
+        match self.watch.link.heard_within(now_s, quiet_s) {
+            (false, _) => format!("nothing from the autopilot for {quiet_s:.1} s"),
+            (true, false) => format!("no position for {quiet_s:.1} s"),
+            _ if self.solve.is_some() => format!("the solver is {quiet_s:.1} s late"),
+            _ if self.solver_failing => "the solver finds no plan".to_owned(),
+            _ => format!("no setpoint for {quiet_s:.1} s"),
         }
     }
 
@@ -920,6 +915,7 @@ impl Shell {
         report.steps_within_rho = self.separation.steps_within_rho;
         report.min_planned_separation_m = self.separation.min_planned;
         report.cas_tick_repeats = self.tick_repeats;
+        report.longest_setpoint_gap_s = self.stream.longest_gap_s();
         report.interrupted = self.interrupted;
         report
     }

@@ -30,9 +30,9 @@ use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
 use intentcas::config::{Autopilot, Config, FailureAction};
-use intentcas::daemon::{self, RunOptions, SolverFault};
+use intentcas::daemon::{RunOptions, SolverFault};
+use intentcas::link::MavMessage;
 use intentcas::link::dialect::{MavCmd, MavSeverity};
-use intentcas::link::{Link, MavMessage};
 use intentcas::model::Point;
 use intentcas::mpc::{Fault, FaultKind};
 use intentcas::sitl::{
@@ -323,17 +323,8 @@ async fn with_fault(
         _ => RunOptions::default(),
     };
     let mut until_s = FAULT_S + AFTER_S;
-    let link = Link::open(
-        &c.link.connect,
-        daemon::link_options(&c).expect("link options"),
-    )
-    .await
-    .expect("the daemon's link");
-    let port = link.local_addr().expect("bound").port();
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let d = tokio::spawn(daemon::run_on_link_with(c, link, run, async move {
-        let _ = stopped.await;
-    }));
+    let mut d = flight::Daemon::start(c, run).await;
+    let port = d.port();
     let mut o = SitlOptions {
         autopilot,
         wait_for_daemon: Some(Duration::from_secs(10)),
@@ -357,9 +348,8 @@ async fn with_fault(
     }
     let sim = Sitl::bind(o).await.expect("the simulator binds");
     let shutdown_at = (fault == FaultCase::Shutdown).then_some(Duration::from_secs_f64(FAULT_S));
-    let mut stop = Some(stop);
     let report = if let Some(at) = shutdown_at {
-        let stop = stop.take();
+        let stop = d.stopper();
         let trigger = async move {
             // Wall time at speed-up 1: the simulator's clock started within a
             // heartbeat of now, so this lands about 1 s into the engagement
@@ -375,12 +365,7 @@ async fn with_fault(
         sim.run(std::future::pending::<()>()).await
     }
     .expect("the simulator ran");
-    if let Some(s) = stop {
-        let _ = s.send(());
-    }
-    d.await
-        .expect("the daemon did not panic")
-        .expect("the daemon ran");
+    d.stop().await;
     report
 }
 

@@ -2,9 +2,8 @@
 //! `intentcas demo` runs them: the physical outcome of whole encounters.
 
 use intentcas::config::Autopilot;
-use intentcas::daemon::{self, DaemonReport, RunOptions};
+use intentcas::daemon::{DaemonReport, RunOptions};
 use intentcas::encounter::Encounter;
-use intentcas::link::Link;
 use intentcas::sitl::{Sitl, SitlOptions, SitlReport};
 use std::time::Duration;
 
@@ -156,14 +155,8 @@ async fn the_same_seed_flies_the_same_at_any_speedup() {
 async fn link_loss_stops_the_stream_and_recovers() {
     let enc = encounter("paper-crossing");
     let config = flight::daemon_config(&enc, Autopilot::ArdupilotCopter);
-    let link = Link::open(&config.link.connect, daemon::link_options(&config).unwrap())
-        .await
-        .unwrap();
-    let port = link.local_addr().unwrap().port();
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let d = tokio::spawn(daemon::run_on_link(config, link, async move {
-        let _ = stopped.await;
-    }));
+    let d = flight::Daemon::start(config, RunOptions::default()).await;
+    let port = d.port();
     // First flight: cut off in the middle of the engagement (40 s simulated).
     let mut so = SitlOptions::new(enc.clone(), format!("udpout:127.0.0.1:{port}"));
     so.speedup = Some(20.0);
@@ -188,8 +181,7 @@ async fn link_loss_stops_the_stream_and_recovers() {
         .run(std::future::pending::<()>())
         .await
         .unwrap();
-    let _ = stop.send(());
-    let report = d.await.unwrap().unwrap();
+    let report = d.stop().await;
     assert!(report.link_losses >= 1, "link loss not noticed");
     assert_safe_and_complete("after the link came back", &s2);
     assert!(

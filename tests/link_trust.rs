@@ -22,12 +22,16 @@ use intentcas::link::dialect::{
 };
 use intentcas::link::signing::{SigningClock, UNITS_PER_SECOND};
 use intentcas::link::{
-    AutopilotPeer, Identity, Link, LinkError, LinkOptions, MavHeader, MavMessage, MavlinkVersion,
-    Received, Rejection, Signing, frame,
+    AutopilotPeer, Identity, Link, LinkError, LinkOptions, MavMessage, Received, Rejection,
+    Signing, frame,
 };
 use tokio::net::UdpSocket;
 use tokio::sync::mpsc;
 use tokio::time::timeout;
+
+mod flight;
+
+use flight::encode;
 
 const WAIT: Duration = Duration::from_secs(5);
 /// Long enough to say nothing more is coming on loopback.
@@ -68,15 +72,6 @@ fn position(time_boot_ms: u32) -> MavMessage {
         alt: 488_000,
         ..Default::default()
     })
-}
-
-fn encode(ids: (u8, u8), sequence: u8, message: &MavMessage) -> Vec<u8> {
-    let header = MavHeader {
-        system_id: u32::from(ids.0),
-        component_id: ids.1,
-        sequence,
-    };
-    frame::encode(MavlinkVersion::V2, header, message).expect("encodes")
 }
 
 async fn socket() -> (UdpSocket, SocketAddr) {

@@ -27,8 +27,12 @@ use intentcas::link::dialect::{
     ATTITUDE_DATA, HEARTBEAT_DATA, MISSION_COUNT_DATA, MISSION_ITEM_INT_DATA, MavAutopilot, MavCmd,
     MavFrame, MavModeFlag, MavState, MavType,
 };
-use intentcas::link::{MavHeader, MavMessage, MavlinkVersion, frame};
+use intentcas::link::{MavMessage, frame};
 use tokio::net::UdpSocket;
+
+mod flight;
+
+use flight::encode;
 
 /// How long the 32 systems keep answering.
 const FLOOD: Duration = Duration::from_secs(20);
@@ -57,15 +61,6 @@ fn rss_kb(pid: u32) -> u64 {
         .find_map(|l| l.strip_prefix("VmRSS:"))
         .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
         .expect("VmRSS")
-}
-
-fn encode(ids: (u8, u8), sequence: u8, message: &MavMessage) -> Vec<u8> {
-    let header = MavHeader {
-        system_id: u32::from(ids.0),
-        component_id: ids.1,
-        sequence,
-    };
-    frame::encode(MavlinkVersion::V2, header, message).expect("encodes")
 }
 
 fn heartbeat(mavtype: MavType) -> MavMessage {

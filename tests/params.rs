@@ -14,10 +14,12 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use intentcas::config::Config;
-use intentcas::daemon;
+use intentcas::daemon::RunOptions;
 use intentcas::link::dialect::{HEARTBEAT_DATA, MavAutopilot, MavModeFlag, MavState, MavType};
 use intentcas::link::{Identity, Link, LinkOptions, MavMessage};
 use serde_json::Value;
+
+mod flight;
 
 const SCRIPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/python/param_gcs.py");
 const RHO_M: f64 = 60.0;
@@ -67,6 +69,7 @@ async fn cas_enable_is_set_to_zero_and_back_from_a_pymavlink_ground_station() {
     }
     let mut config = Config::default();
     config.link.connect = "udpin:127.0.0.1:0".into();
+    config.daemon.state_dir = Some(flight::state_dir("params"));
     config.controller.rho_m = RHO_M;
     let (system, component) = (config.link.system_id, config.link.component_id);
 
@@ -96,14 +99,8 @@ async fn cas_enable_is_set_to_zero_and_back_from_a_pymavlink_ground_station() {
     config.link.outputs = vec![format!("127.0.0.1:{gs_port}")];
     eprintln!("ground station on 127.0.0.1:{gs_port}");
 
-    let link = Link::open(&config.link.connect, daemon::link_options(&config).unwrap())
-        .await
-        .unwrap();
-    let port = link.local_addr().unwrap().port();
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let d = tokio::spawn(daemon::run_on_link(config, link, async move {
-        let _ = stopped.await;
-    }));
+    let d = flight::Daemon::start(config, RunOptions::default()).await;
+    let port = d.port();
 
     // The autopilot beside the ground station, as on a real vehicle.
     let (ap_stop, mut ap_stopped) = tokio::sync::oneshot::channel::<()>();
@@ -141,10 +138,7 @@ async fn cas_enable_is_set_to_zero_and_back_from_a_pymavlink_ground_station() {
     .unwrap();
     let _ = ap_stop.send(());
     ap.await.unwrap();
-    let _ = stop.send(());
-    d.await
-        .expect("the daemon did not panic")
-        .expect("the daemon ran");
+    d.stop().await;
     assert!(
         status.as_ref().is_ok_and(|s| s.success()),
         "the ground station failed ({status:?}): {stderr}"

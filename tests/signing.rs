@@ -18,11 +18,11 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
 use intentcas::config::{Autopilot, Config};
-use intentcas::daemon::{self, pipeline::Pipeline};
+use intentcas::daemon::{RunOptions, pipeline::Pipeline};
 use intentcas::link::dialect::{
     COMMAND_LONG_DATA, GLOBAL_POSITION_INT_DATA, MavCmd, MavModeFlag, SET_MODE_DATA,
 };
-use intentcas::link::{Link, LinkOptions, MavHeader, MavMessage, MavlinkVersion, Signing, frame};
+use intentcas::link::{LinkOptions, MavHeader, MavMessage, MavlinkVersion, Signing, frame};
 use intentcas::sitl::{Sitl, SitlOptions};
 use mavlink::{MAVLinkV2MessageRaw, SigningConfig, SigningData};
 
@@ -119,14 +119,9 @@ async fn a_signing_daemon_ignores_unsigned_commands_and_forged_positions_and_fli
         options.signing_timestamp_file,
         Some(state_dir.join("signing-timestamp"))
     );
-    let link = Link::open(&config.link.connect, options)
-        .await
-        .expect("binds");
-    let daemon_addr = link.local_addr().expect("udp");
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let d = tokio::spawn(daemon::run_on_link(config, link, async move {
-        let _ = stopped.await;
-    }));
+    // The daemon opens its link with the same options.
+    let d = flight::Daemon::start(config, RunOptions::default()).await;
+    let daemon_addr = d.addr;
 
     // The attacker: its own socket on loopback, sending until told to stop.
     let sent = Arc::new(Sent::default());
@@ -184,8 +179,7 @@ async fn a_signing_daemon_ignores_unsigned_commands_and_forged_positions_and_fli
     attacker.await.expect("attacker");
     // Let the daemon read what is still queued before it stops.
     tokio::time::sleep(Duration::from_millis(500)).await;
-    let _ = stop.send(());
-    let d = d.await.expect("joins").expect("runs");
+    let d = d.stop().await;
     assert!(state_dir.join("signing-timestamp").exists());
     let _ = std::fs::remove_dir_all(&state_dir);
 

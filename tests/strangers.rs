@@ -25,12 +25,12 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use intentcas::config::{Autopilot, Config};
-use intentcas::daemon::{self, DaemonReport, RunOptions};
+use intentcas::daemon::{DaemonReport, RunOptions};
 use intentcas::link::dialect::{
     ATTITUDE_DATA, GLOBAL_POSITION_INT_DATA, HEARTBEAT_DATA, MavAutopilot, MavModeFlag, MavState,
     MavType,
 };
-use intentcas::link::{Link, MavHeader, MavMessage, MavlinkVersion, frame};
+use intentcas::link::{MavHeader, MavMessage, MavlinkVersion, frame};
 use intentcas::sitl::{Sitl, SitlOptions, SitlReport};
 use tokio::net::UdpSocket;
 
@@ -136,28 +136,12 @@ where
     T: Send + 'static,
 {
     let enc = flight::builtin(SCENARIO);
-    let mut config: Config = flight::daemon_config(&enc, Autopilot::ArdupilotCopter);
-    let state = std::env::temp_dir().join(format!(
-        "intentcas-strangers-{}-{}",
-        std::process::id(),
-        NEXT.fetch_add(1, Ordering::Relaxed)
-    ));
-    std::fs::create_dir_all(&state).expect("state dir");
-    config.daemon.state_dir = Some(state.clone());
+    // Its own state directory (`flight::daemon_config`).
+    let config: Config = flight::daemon_config(&enc, Autopilot::ArdupilotCopter);
+    let state = config.daemon.state_dir.clone().expect("a state directory");
 
-    let link = Link::open(&config.link.connect, daemon::link_options(&config).unwrap())
-        .await
-        .unwrap();
-    let daemon_addr = link.local_addr().unwrap();
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let d = tokio::spawn(daemon::run_on_link_with(
-        config,
-        link,
-        RunOptions::default(),
-        async move {
-            let _ = stopped.await;
-        },
-    ));
+    let d = flight::Daemon::start(config, RunOptions::default()).await;
+    let daemon_addr = d.addr;
 
     let relay = Arc::new(UdpSocket::bind("127.0.0.1:0").await.unwrap());
     let relay_addr = relay.local_addr().unwrap();
@@ -193,11 +177,7 @@ where
     let wall = started.elapsed();
     done.store(true, Ordering::Relaxed);
     let stranger = s.await.expect("the stranger did not panic");
-    let _ = stop.send(());
-    let daemon = d
-        .await
-        .expect("the daemon did not panic")
-        .expect("the daemon ran");
+    let daemon = d.stop().await;
     r.await.expect("the relay did not panic");
     let _ = std::fs::remove_dir_all(&state);
     let log = std::mem::take(&mut *log.lock().unwrap());
@@ -209,8 +189,6 @@ where
         wall,
     }
 }
-
-static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 
 /// Forwards the simulator's datagrams to the daemon and the daemon's to
 /// the simulator (the last endpoint that was not the daemon), logging what

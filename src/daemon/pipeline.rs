@@ -87,8 +87,6 @@ pub struct Incoming {
     pub own_position: bool,
     /// The vehicle clock went backwards: reset the controller.
     pub clock_reset: bool,
-    /// A ground station set `CAS_ENABLE` to this (see [`super::params`]).
-    pub enable_changed: Option<bool>,
 }
 
 /// One control step's work: prediction, trees, MPC, conflict assessment.
@@ -282,7 +280,6 @@ impl Pipeline {
         if is_param_message(message) {
             let p = self.params.on_message(header, message);
             out.send.extend(p.send);
-            out.enable_changed = p.enable_changed;
             if let Some(enabled) = p.enable_changed {
                 let sent = self.set_enabled(enabled);
                 out.send.extend(sent);
@@ -300,7 +297,7 @@ impl Pipeline {
         if applied.autopilot_heartbeat
             && let Some(status) = self.world.autopilot().copied()
         {
-            let at = self.mission_point(now);
+            let at = self.mission_point();
             let flavour = self.world.flavour();
             out.send
                 .extend(self.guidance.on_heartbeat(&status, flavour, at, now));
@@ -398,11 +395,13 @@ impl Pipeline {
         out
     }
 
-    /// Where the own mission stands at `t_ms`, for a hand-back or failsafe.
-    fn mission_point(&self, t_ms: u64) -> MissionPoint {
-        self.world
-            .snapshot(t_ms)
-            .map_or_else(MissionPoint::default, |s| MissionPoint::of(&s))
+    /// Where the own mission stands, for a hand-back or failsafe (without
+    /// building a snapshot: this runs at every heartbeat).
+    fn mission_point(&self) -> MissionPoint {
+        MissionPoint {
+            active_seq: self.world.active_seq(),
+            reported_seq: self.world.reported_seq(),
+        }
     }
 
     /// `Some(what)` when `message` is another station's command that takes
@@ -471,7 +470,7 @@ impl Pipeline {
     /// aircraft to `guidance.on_failure` if we hold control.
     pub fn failsafe(&mut self, reason: &str) -> Vec<MavMessage> {
         let t = self.world.vehicle_time_ms().unwrap_or(self.last_step_ms);
-        let at = self.mission_point(t);
+        let at = self.mission_point();
         let out = self.guidance.failsafe(reason, self.world.flavour(), at, t);
         self.record_events();
         out
@@ -480,14 +479,14 @@ impl Pipeline {
     /// The failsafe's mode command again, while it is on.
     pub fn failsafe_retry(&mut self) -> Vec<MavMessage> {
         let t = self.world.vehicle_time_ms().unwrap_or(self.last_step_ms);
-        let at = self.mission_point(t);
+        let at = self.mission_point();
         self.guidance.failsafe_retry(at, t)
     }
 
     /// `CAS_ENABLE` changed: disabling while in control hands back.
     pub fn set_enabled(&mut self, enabled: bool) -> Vec<MavMessage> {
         let t = self.world.vehicle_time_ms().unwrap_or(self.last_step_ms);
-        let at = self.mission_point(t);
+        let at = self.mission_point();
         let out = self
             .guidance
             .set_enabled(enabled, self.world.flavour(), at, t);

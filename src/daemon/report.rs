@@ -130,6 +130,9 @@ pub struct DaemonReport {
     pub min_planned_separation_m: Option<f64>,
     /// `CAS_TICK`s sent again for a lockstepped simulator that lost them.
     pub cas_tick_repeats: u64,
+    /// The longest silence of the setpoint stream while it was owed to the
+    /// autopilot, wall s (the failsafe comes at `guidance.failsafe_after_s`).
+    pub longest_setpoint_gap_s: f64,
     /// Solves cut short, by why (whatever plan the fallback chain then gave).
     pub interrupted: InterruptionCounts,
 }

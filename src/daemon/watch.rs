@@ -83,6 +83,13 @@ impl LinkWatch {
         }
     }
 
+    /// Whether the autopilot's heartbeat and its position were heard within
+    /// the last `window_s` before `now_s`, in that order.
+    pub fn heard_within(&self, now_s: f64, window_s: f64) -> (bool, bool) {
+        let within = |t: Option<f64>| t.is_some_and(|t| now_s - t <= window_s);
+        (within(self.heartbeat_s), within(self.position_s))
+    }
+
     /// Lost now.
     pub fn is_lost(&self) -> bool {
         self.lost
@@ -250,6 +257,9 @@ mod tests {
             })
         );
         assert_eq!((w.losses(), w.position_losses()), (2, 1));
+        w.heard(11.0, true, false);
+        assert_eq!(w.heard_within(12.0, 2.0), (true, false));
+        assert_eq!(w.heard_within(14.0, 2.0), (false, false));
         assert!(w.is_lost());
     }
 }

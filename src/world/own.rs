@@ -344,12 +344,17 @@ impl World {
     }
 
     /// The active own mission item: the autopilot's, or ours when we fly.
-    pub(super) fn active_seq(&self) -> Option<u16> {
+    pub fn active_seq(&self) -> Option<u16> {
         let mission = self.mission.as_ref()?;
         let reported = self.mission_current.map(|(seq, _)| seq);
         let first = mission.items.first().map(|i| i.seq);
         let seq = reported.or(first)?;
         Some(self.progress.map_or(seq, |p| p.max(seq)))
+    }
+
+    /// The active item as the autopilot last reported it (`MISSION_CURRENT`).
+    pub fn reported_seq(&self) -> Option<u16> {
+        self.mission_current.map(|(seq, _)| seq)
     }
 
     pub(super) fn update_progress(&mut self, position: Point) {

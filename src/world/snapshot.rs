@@ -103,7 +103,7 @@ impl World {
             own_alt_m: own.alt_m,
             route,
             active_seq,
-            reported_seq: self.mission_current.map(|(seq, _)| seq),
+            reported_seq: self.reported_seq(),
             mission_complete,
             observations,
             threats,
