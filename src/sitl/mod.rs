@@ -150,6 +150,7 @@ pub mod modes;
 pub mod outage;
 pub mod report;
 mod traffic;
+pub mod wind;
 mod wire;
 
 use std::future::Future;
