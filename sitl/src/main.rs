@@ -158,6 +158,14 @@ struct Args {
     /// After the last waypoint fly the mission again from the first (never completes).
     #[arg(long)]
     loop_mission: bool,
+    /// Wind on the own aircraft and the traffic: `SPEED@FROM[+GUST]` (m/s,
+    /// degrees it blows from, gust standard deviation m/s), e.g. `5@270+1.5`.
+    #[arg(long, default_value = "calm", value_name = "SPEED@FROM[+GUST]")]
+    wind: sitl::wind::WindSpec,
+    /// How the traffic flies its route: `paper` (open loop, the paper's) or
+    /// `autopilot` (path following that corrects drift and wind).
+    #[arg(long, default_value = "paper")]
+    traffic_model: sitl::TrafficModel,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -286,6 +294,8 @@ fn run(args: Args) -> Result<()> {
             None => None,
         },
         loop_mission: args.loop_mission,
+        wind: args.wind,
+        traffic_model: args.traffic_model,
         // The binary reports no trajectory: do not keep one.
         record_trajectory: false,
         ..SitlOptions::new(encounter, args.connect.clone())

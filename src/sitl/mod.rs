@@ -256,6 +256,46 @@ pub struct SitlOptions {
     /// Simulated second at which the autopilot reboots: `time_boot_ms`
     /// restarts from 0, the mode stays ([`outage`]); `None`: never.
     pub reboot_at_s: Option<f64>,
+    /// The wind, on the own aircraft and the traffic alike ([`wind`]).
+    pub wind: wind::WindSpec,
+    /// How the traffic flies its route ([`TrafficModel`]).
+    pub traffic_model: TrafficModel,
+}
+
+/// How the simulated traffic flies its declared route.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TrafficModel {
+    /// The paper's: the Dubins turn-rate schedule from its start, open
+    /// loop, plus the seeded disturbance; drift is never corrected.
+    #[default]
+    Paper,
+    /// An autopilot's path following (an L1 / NPFG kind of law): drift
+    /// and wind are corrected back onto the route, turns at the turn limit.
+    Autopilot,
+}
+
+impl std::fmt::Display for TrafficModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            TrafficModel::Paper => "paper",
+            TrafficModel::Autopilot => "autopilot",
+        })
+    }
+}
+
+impl std::str::FromStr for TrafficModel {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "paper" => Ok(TrafficModel::Paper),
+            "autopilot" => Ok(TrafficModel::Autopilot),
+            other => Err(format!(
+                "unknown traffic model {other:?} (expected paper or autopilot)"
+            )),
+        }
+    }
 }
 
 impl SitlOptions {
@@ -288,6 +328,8 @@ impl SitlOptions {
             record_trajectory: true,
             outages: Vec::new(),
             reboot_at_s: None,
+            wind: wind::WindSpec::CALM,
+            traffic_model: TrafficModel::Paper,
         }
     }
 }
@@ -361,6 +403,9 @@ impl SitlOptions {
             return Err(bad("px4_offboard_loss_mode", "not a PX4 mode".into()));
         }
         outage::Schedule::check(&self.outages, self.reboot_at_s)
+            .map_err(|(name, reason)| bad(name, reason))?;
+        self.wind
+            .check()
             .map_err(|(name, reason)| bad(name, reason))?;
         if self.lockstep_grace.is_zero() {
             return Err(bad("lockstep_grace", "must be positive".into()));
