@@ -1230,6 +1230,48 @@ pub struct GuidanceConfig {
     /// How long the setpoint stream may stop while we hold control before
     /// the aircraft is handed to `on_failure`, s.
     pub failsafe_after_s: f64,
+    /// When control is taken: for a predicted conflict (`on-conflict`, the
+    /// daemon's), or at every step the aircraft may be taken (`always-on`,
+    /// the paper's controller, for its figures).
+    pub policy: Policy,
+    /// `CAS_ENABLE` at start: `false` watches and advises (`COLLISION`)
+    /// but never takes control until a ground station enables it.
+    pub enabled: bool,
+}
+
+/// When guidance takes control (`guidance.policy`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Policy {
+    /// For a predicted conflict only; handed back once it has cleared.
+    #[default]
+    OnConflict,
+    /// Always, from the first step it may engage to the end of the mission:
+    /// the paper's controller, which plans and flies every step.
+    AlwaysOn,
+}
+
+impl std::fmt::Display for Policy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Policy::OnConflict => "on-conflict",
+            Policy::AlwaysOn => "always-on",
+        })
+    }
+}
+
+impl std::str::FromStr for Policy {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "on-conflict" => Ok(Policy::OnConflict),
+            "always-on" => Ok(Policy::AlwaysOn),
+            other => Err(format!(
+                "unknown policy {other:?} (expected on-conflict or always-on)"
+            )),
+        }
+    }
 }
 
 impl Default for GuidanceConfig {
@@ -1241,6 +1283,8 @@ impl Default for GuidanceConfig {
             engage_from: vec![MISSION_MODE_NAME.to_owned()],
             on_failure: FailureAction::default(),
             failsafe_after_s: DEFAULT_FAILSAFE_AFTER_S,
+            policy: Policy::OnConflict,
+            enabled: true,
         }
     }
 }

@@ -13,6 +13,7 @@
 //!
 //! Units: SI in the local NED frame of [`crate::model`].
 
+use crate::baseline::Perpendicular;
 use crate::config::{ControllerConfig, Variant};
 use crate::dubins::{DubinsError, DubinsPath, turn_rate_schedule};
 use crate::model::{Input, Limits, State};
@@ -69,6 +70,11 @@ pub struct Controller {
     limits: Limits,
     sets: Vec<ScenarioSet>,
     rates: Vec<f64>,
+    /// The `perpendicular` variant flies ArduPilot's avoidance instead of
+    /// the MPC (the tree's predictions still judge conflicts).
+    baseline: Option<Perpendicular>,
+    /// The speed of the last plan's first input (the baseline's own speed).
+    last_speed: f64,
 }
 
 impl Controller {
@@ -81,11 +87,18 @@ impl Controller {
     ) -> Result<Self, ControlError> {
         let tree = match variant {
             Variant::Classic => ScenarioTree::nominal(config.horizon),
-            Variant::Tree | Variant::NoIntent => {
+            Variant::Tree | Variant::NoIntent | Variant::Perpendicular => {
                 ScenarioTree::new(config.branches, config.robust_horizon, config.horizon)?
             }
-            Variant::None | Variant::Perpendicular => return Err(ControlError::NoMpc(variant)),
+            Variant::None => return Err(ControlError::NoMpc(variant)),
         };
+        let baseline = (variant == Variant::Perpendicular).then(|| {
+            Perpendicular::new(
+                limits,
+                config.sample_time_s,
+                config.rho_m + crate::config::DEFAULT_CONFLICT_MARGIN_M,
+            )
+        });
         Ok(Self {
             variant,
             tree,
@@ -94,6 +107,8 @@ impl Controller {
             limits,
             sets: Vec::new(),
             rates: Vec::new(),
+            baseline,
+            last_speed: limits.speed_max,
         })
     }
 
@@ -121,6 +136,62 @@ impl Controller {
     pub fn predict(&mut self, intruders: &[Observation]) -> &[ScenarioSet] {
         self.predict_all(intruders);
         &self.sets
+    }
+
+    /// [`Controller::predict`], returning how many predictions fell back
+    /// to a straight line: the first half of [`Controller::step`], for a
+    /// caller that solves only when the predictions call for it.
+    pub fn predict_counting(&mut self, intruders: &[Observation]) -> usize {
+        self.predict_all(intruders)
+    }
+
+    /// The second half of [`Controller::step`]: plan against the scenario
+    /// sets of the last prediction (`prediction_fallbacks` is reported).
+    pub fn plan(
+        &mut self,
+        own: State,
+        target: State,
+        intruders: &[Observation],
+        prediction_fallbacks: usize,
+    ) -> Decision {
+        if let Some(b) = self.baseline.as_mut() {
+            let started = std::time::Instant::now();
+            let input = b.step(own, self.last_speed, target, intruders);
+            let s = self.mpc.settings();
+            let plan = Plan::from_inputs(own, vec![input; s.horizon.max(1)], s.dt);
+            self.last_speed = input.v;
+            let report = SolveReport {
+                wall_ms: started.elapsed().as_secs_f64() * 1000.0,
+                ..SolveReport::baseline()
+            };
+            return Decision {
+                plan,
+                report,
+                prediction_fallbacks,
+            };
+        }
+        let problem = Problem {
+            state: own,
+            target,
+            limits: self.limits,
+            intruders: &self.sets,
+        };
+        let (plan, report) = self.mpc.solve(&problem);
+        if let Some(first) = plan.first() {
+            self.last_speed = first.v;
+        }
+        Decision {
+            plan,
+            report,
+            prediction_fallbacks,
+        }
+    }
+
+    /// Whether the baseline is avoiding a threat now (`perpendicular` only).
+    pub fn baseline_avoiding(&self) -> bool {
+        self.baseline
+            .as_ref()
+            .is_some_and(Perpendicular::is_avoiding)
     }
 
     /// Fill `self.sets`; returns how many predictions fell back to straight.
@@ -163,18 +234,7 @@ impl Controller {
     /// Predict every intruder and solve.
     pub fn step(&mut self, own: State, target: State, intruders: &[Observation]) -> Decision {
         let prediction_fallbacks = self.predict_all(intruders);
-        let problem = Problem {
-            state: own,
-            target,
-            limits: self.limits,
-            intruders: &self.sets,
-        };
-        let (plan, report) = self.mpc.solve(&problem);
-        Decision {
-            plan,
-            report,
-            prediction_fallbacks,
-        }
+        self.plan(own, target, intruders, prediction_fallbacks)
     }
 }
 

@@ -70,7 +70,9 @@ pub mod state;
 pub mod watch;
 
 use std::future::Future;
-use std::time::{Duration, Instant};
+use std::time::Duration;
+
+use tokio::time::Instant;
 
 use thiserror::Error;
 use tokio::task::JoinHandle;
@@ -127,13 +129,36 @@ pub fn link_options(config: &Config) -> Result<LinkOptions, DaemonError> {
     Ok(LinkOptions::from_config(config)?)
 }
 
+/// Sees every control step the daemon completes: an in-process flight
+/// records the plans and conflicts of its steps through one (the daemon
+/// itself needs none).
+pub trait StepObserver: Send + Sync {
+    /// A step's request and what it computed, as guidance took it.
+    fn on_step(&self, request: &StepRequest, result: &StepResult);
+}
+
 /// How to run the daemon beyond its configuration.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Clone, Default)]
 pub struct RunOptions {
     /// Test hook, not a configuration key: make the MPC fail in the running
     /// daemon, to test the fallback chain end to end.
     #[doc(hidden)]
     pub solver_fault: Option<SolverFault>,
+    /// Keep no state file: a flight of the simulator run in-process, where
+    /// each run is a fresh aircraft and many run at once.
+    pub stateless: bool,
+    /// Told of every completed control step.
+    pub observer: Option<std::sync::Arc<dyn StepObserver>>,
+}
+
+impl std::fmt::Debug for RunOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RunOptions")
+            .field("solver_fault", &self.solver_fault)
+            .field("stateless", &self.stateless)
+            .field("observer", &self.observer.is_some())
+            .finish()
+    }
 }
 
 /// A solver fault injected into every `every`-th MPC solve (the first
@@ -276,7 +301,13 @@ pub async fn run_on_link_with(
     config.validate()?;
     let controller = pipeline::controller_for(&config)?;
     let failsafe_after = Duration::from_secs_f64(config.guidance.failsafe_after_s);
-    let state = match config.daemon.state_dir() {
+    let state_dir = if options.stateless {
+        None
+    } else {
+        config.daemon.state_dir()
+    };
+    let state = match state_dir {
+        _ if options.stateless => None,
         Some(dir) => Some(state::StateFile::new(
             &dir,
             config.link.autopilot_system_id,
@@ -662,6 +693,9 @@ impl Shell {
                     return;
                 }
                 self.watch_separation(&request, &result);
+                if let Some(o) = &self.options.observer {
+                    o.on_step(&request, &result);
+                }
                 self.remember_tick(&step);
                 if self.send_all(step).await {
                     self.setpoint_latency

@@ -81,7 +81,7 @@ mod stream;
 
 use tracing::{error, info, warn};
 
-use crate::config::{Autopilot, Config, FailureAction};
+use crate::config::{Autopilot, Config, FailureAction, Policy};
 use crate::control::Decision;
 use crate::link::MavMessage;
 use crate::link::dialect::{COMMAND_ACK_DATA, MavCmd, MavResult, MavSeverity, STATUSTEXT_DATA};
@@ -124,6 +124,10 @@ pub struct GuidanceSettings {
     pub engage_from: Vec<String>,
     /// Where the aircraft goes when we cannot go on.
     pub on_failure: FailureAction,
+    /// When control is taken (`guidance.policy`).
+    pub policy: Policy,
+    /// `CAS_ENABLE` at start.
+    pub enabled: bool,
 }
 
 impl GuidanceSettings {
@@ -143,6 +147,8 @@ impl GuidanceSettings {
             setpoint_period_ms: ((1000.0 / config.guidance.setpoint_rate_hz).floor() as u64).max(1),
             engage_from: config.guidance.engage_from.clone(),
             on_failure: config.guidance.on_failure,
+            policy: config.guidance.policy,
+            enabled: config.guidance.enabled,
         }
     }
 
@@ -311,6 +317,7 @@ impl Guidance {
     /// Guidance for `settings`, watching.
     pub fn new(settings: GuidanceSettings) -> Self {
         Self {
+            enabled: settings.enabled,
             settings,
             phase: Phase::Monitoring,
             flavour: Autopilot::default(),
@@ -323,7 +330,6 @@ impl Guidance {
             blocked_reason: None,
             events: Vec::new(),
             counters: GuidanceCounters::default(),
-            enabled: true,
             latched: false,
             taken_from: None,
             seq_at_engage: None,
@@ -487,7 +493,10 @@ impl Guidance {
             self.plan = Some((self.hold(snapshot), start));
         }
         let mut out = Vec::new();
-        let conflict = assessment.conflict();
+        // The paper's controller flies every step: while there is a mission
+        // to fly, always-on guidance treats each step as one to hold.
+        let always = self.settings.policy == Policy::AlwaysOn && !snapshot.route.is_empty();
+        let conflict = assessment.conflict() || always;
         if !conflict && self.latched {
             info!("guidance: the conflict we stood down from has cleared");
             self.latched = false;
@@ -812,7 +821,8 @@ impl Guidance {
         t_ms: u64,
         out: &mut Vec<MavMessage>,
     ) {
-        let conflict = assessment.conflict();
+        let conflict = assessment.conflict()
+            || (self.settings.policy == Policy::AlwaysOn && !snapshot.route.is_empty());
         let mode = snapshot
             .autopilot
             .map(|a| flavour::mode_of(self.flavour, a.custom_mode));

@@ -46,8 +46,14 @@ pub struct StepRequest {
     pub t_ms: u64,
     /// What the step sees.
     pub snapshot: Snapshot,
-    /// Run the MPC (there is traffic, or we hold control).
+    /// Predict and assess (there is traffic, or we hold control).
     pub solve: bool,
+    /// Plan whatever the assessment says: we hold control, or the policy
+    /// is always on.
+    pub plan_needed: bool,
+    /// Plan for a conflict: guidance is enabled (`CAS_ENABLE`), so a
+    /// conflict may engage.
+    pub may_engage: bool,
     /// The previous step solved too: its plan is a good warm start.
     pub warm: bool,
     /// Clock generation: a result from before a clock reset is dropped.
@@ -109,13 +115,22 @@ pub fn run_step(
         let p = snapshot.own.position() + snapshot.own.direction() * reach;
         State::new(p.x, p.y, snapshot.own.heading)
     });
+    let fallbacks = controller.predict_counting(&snapshot.observations);
+    let assessment = settings.assess(snapshot, controller.scenario_sets());
+    // A step without a conflict, while nobody needs a plan, does not solve:
+    // the predictions alone tell guidance there is nothing to do.
+    if !(request.plan_needed || (request.may_engage && assessment.conflict())) {
+        return StepResult {
+            decision: None,
+            assessment,
+        };
+    }
     if !request.warm {
         // The last plan is from before a pause in solving: a stale warm
         // start is worse than none.
         controller.reset();
     }
-    let decision = controller.step(snapshot.own, target, &snapshot.observations);
-    let assessment = settings.assess(snapshot, controller.scenario_sets());
+    let decision = controller.plan(snapshot.own, target, &snapshot.observations, fallbacks);
     StepResult {
         decision: Some(decision),
         assessment,
@@ -379,16 +394,22 @@ impl Pipeline {
                             super::shadow::SHADOW_STEPS
                         );
                     }
-                    let solve = !snapshot.observations.is_empty() || self.guidance.holds_control();
+                    let holds = self.guidance.holds_control();
+                    let solve = !snapshot.observations.is_empty() || holds;
+                    let settings = self.guidance.settings();
+                    let always = settings.policy == crate::config::Policy::AlwaysOn
+                        && !snapshot.route.is_empty();
+                    let may_engage = self.guidance.enabled();
                     self.in_flight = Some(boundary);
                     out.step = Some(StepRequest {
                         t_ms: boundary,
                         snapshot,
                         solve,
+                        plan_needed: holds || (may_engage && always),
+                        may_engage,
                         warm: self.solved_last_step,
                         generation: self.generation,
                     });
-                    self.solved_last_step = solve;
                 }
             }
         }
@@ -569,6 +590,7 @@ impl Pipeline {
         self.control_steps += 1;
         self.last_step_ms = request.t_ms;
         self.failed_steps = 0;
+        self.solved_last_step = result.decision.is_some();
         if let Some(d) = &result.decision {
             self.solves += 1;
             self.solve_ms.push(d.report.wall_ms);

@@ -29,6 +29,7 @@ use tokio::net::UdpSocket;
 use tracing::{debug, info, warn};
 
 use super::frame::{self, FrameLayout, Scan};
+use super::memory::MemorySocket;
 use super::signing::{Signer, SigningClock, SystemSigningClock, TimestampStore, Verdict};
 use super::{
     Backoff, DEFAULT_SIGNING_LINK_ID, Identity, LinkError, MavHeader, MavMessage, MavlinkVersion,
@@ -269,7 +270,7 @@ enum Kind {
 }
 
 struct UdpEndpoint {
-    socket: Arc<UdpSocket>,
+    socket: Datagrams,
     /// Fixed destination (`udpout`, `udpbcast`); `None` for `udpin`.
     destination: Option<SocketAddr>,
 }
@@ -280,8 +281,39 @@ enum Conn {
     Crate(AsyncConnection<MavMessage>),
 }
 
+/// A datagram socket: a real UDP one, or one end of an in-process channel
+/// ([`super::memory`]), which behaves as UDP to everything above it.
+#[derive(Clone)]
+enum Datagrams {
+    Udp(Arc<UdpSocket>),
+    Memory(Arc<MemorySocket>),
+}
+
+impl Datagrams {
+    async fn send_to(&self, bytes: &[u8], to: SocketAddr) -> io::Result<usize> {
+        match self {
+            Datagrams::Udp(s) => s.send_to(bytes, to).await,
+            Datagrams::Memory(s) => s.send_to(bytes, to),
+        }
+    }
+
+    async fn recv_from(&self, buf: &mut [u8]) -> io::Result<(usize, SocketAddr)> {
+        match self {
+            Datagrams::Udp(s) => s.recv_from(buf).await,
+            Datagrams::Memory(s) => s.recv_from(buf).await,
+        }
+    }
+
+    fn local_addr(&self) -> io::Result<SocketAddr> {
+        match self {
+            Datagrams::Udp(s) => s.local_addr(),
+            Datagrams::Memory(s) => Ok(s.local_addr()),
+        }
+    }
+}
+
 struct UdpConn {
-    socket: Arc<UdpSocket>,
+    socket: Datagrams,
     /// Where our frames go, and with an autopilot the one endpoint that may
     /// use its ids.
     peer: Mutex<Option<SocketAddr>>,
@@ -403,6 +435,36 @@ impl Link {
     /// [`LinkOptions::reconnect`] `None` it tries once).
     pub async fn open(url: &str, options: LinkOptions) -> Result<Link, LinkError> {
         let endpoint = Endpoint::parse(url).await?;
+        let link = Self::on_endpoint(url, endpoint, options)?;
+        if let Endpoint::Crate(_, Kind::File) = link.endpoint {
+            // A file is opened once: it is not reopened after its end.
+            let conn = link.endpoint_connect().await?;
+            bump(&link.counters.connects);
+            *lock(&link.slot) = Some(conn);
+        }
+        Ok(link)
+    }
+
+    /// Two links joined by an in-process datagram channel, as if `a` sent
+    /// with `udpout` to `b` and back (each end's peer is fixed to the other):
+    /// real frames, encoded, signed and decoded as on UDP, without a socket.
+    /// `simulate` and `evaluate` fly the simulator and the daemon on one.
+    pub fn memory_pair(a: LinkOptions, b: LinkOptions) -> Result<(Link, Link), LinkError> {
+        let (sa, sb) = MemorySocket::pair();
+        let end = |socket: MemorySocket, options: LinkOptions| {
+            let url = format!("memory:{}", socket.local_addr().port());
+            let destination = Some(socket.remote_addr());
+            let endpoint = Endpoint::Udp(UdpEndpoint {
+                socket: Datagrams::Memory(Arc::new(socket)),
+                destination,
+            });
+            Self::on_endpoint(&url, endpoint, options)
+        };
+        Ok((end(sa, a)?, end(sb, b)?))
+    }
+
+    /// The link on an endpoint already made; a UDP-like one is connected.
+    fn on_endpoint(url: &str, endpoint: Endpoint, options: LinkOptions) -> Result<Link, LinkError> {
         if !options.outputs.is_empty() && !matches!(endpoint, Endpoint::Udp(_)) {
             return Err(LinkError::Url {
                 url: url.to_owned(),
@@ -452,7 +514,7 @@ impl Link {
                 (None, None, None) => (None, PeerRule::LastSender),
             };
             let conn = Conn::Udp(UdpConn {
-                socket: Arc::clone(&udp.socket),
+                socket: udp.socket.clone(),
                 peer: Mutex::new(peer),
                 rule,
                 rx: tokio::sync::Mutex::new(UdpRx {
@@ -461,12 +523,6 @@ impl Link {
                 }),
             });
             *lock(&link.slot) = Some(Arc::new(conn));
-        }
-        if let Endpoint::Crate(_, Kind::File) = link.endpoint {
-            // A file is opened once: it is not reopened after its end.
-            let conn = link.endpoint_connect().await?;
-            bump(&link.counters.connects);
-            *lock(&link.slot) = Some(conn);
         }
         Ok(link)
     }
@@ -884,7 +940,7 @@ impl Link {
                 };
                 let mut to_outputs = false;
                 for output in self.outputs.iter().filter(|o| Some(**o) != peer) {
-                    match udp.socket.send_to(bytes, output).await {
+                    match udp.socket.send_to(bytes, *output).await {
                         Ok(_) => to_outputs = true,
                         Err(e) => {
                             // A ground station that is away must not fail
@@ -1096,7 +1152,7 @@ impl Endpoint {
                     .await
                     .map_err(connect_error)?;
                 Ok(Endpoint::Udp(UdpEndpoint {
-                    socket: Arc::new(socket),
+                    socket: Datagrams::Udp(Arc::new(socket)),
                     destination: None,
                 }))
             }
@@ -1112,7 +1168,7 @@ impl Endpoint {
                     socket.set_broadcast(true).map_err(connect_error)?;
                 }
                 Ok(Endpoint::Udp(UdpEndpoint {
-                    socket: Arc::new(socket),
+                    socket: Datagrams::Udp(Arc::new(socket)),
                     destination: Some(destination),
                 }))
             }

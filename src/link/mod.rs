@@ -103,6 +103,7 @@
 
 mod connection;
 pub mod frame;
+mod memory;
 pub mod mission;
 pub mod signing;
 

@@ -281,6 +281,27 @@ pub struct SolveReport {
     pub interrupted: Option<Interruption>,
 }
 
+impl SolveReport {
+    /// The report of a plan that no solver made (the `perpendicular`
+    /// baseline's): optimal by its own rule, no iterations, no cost.
+    pub fn baseline() -> Self {
+        Self {
+            status: SolveStatus::Optimal,
+            scp_iterations: 0,
+            clarabel_iterations: 0,
+            cost: 0.0,
+            min_separation_m: None,
+            wall_ms: 0.0,
+            side: PassSide::Clear,
+            starts: 0,
+            separation_rows: 0,
+            separation_rows_unpruned: 0,
+            fallback: None,
+            interrupted: None,
+        }
+    }
+}
+
 /// Exact evaluation of a rolled-out plan.
 #[derive(Debug, Clone, Copy)]
 struct Eval {

@@ -44,7 +44,7 @@ use super::{AUTOPILOT_COMPONENT_ID, AUTOPILOT_SYSTEM_ID, SitlError, SitlOptions}
 use crate::config::Autopilot as Flavour;
 use crate::geo::LocalFrame;
 use crate::link::dialect::{COMMAND_ACK_DATA, MISSION_ITEM_REACHED_DATA, MavCmd, MavResult};
-use crate::link::{Identity, Link, LinkOptions, MavMessage, Received, SharedTlog};
+use crate::link::{Link, MavMessage, Received, SharedTlog};
 use crate::tlog::{TlogWriter, unix_time_us};
 
 /// Frames handled in one wait before the deadline is looked at again, so a
@@ -127,6 +127,18 @@ pub(super) struct Engine {
 
 impl Engine {
     pub async fn new(options: SitlOptions) -> Result<Self, SitlError> {
+        options.check()?;
+        let link = Link::open(
+            &options.connect_url,
+            super::Sitl::link_options(options.signing.clone()),
+        )
+        .await?;
+        Self::on_link(options, link)
+    }
+
+    /// The engine on a link already open (an in-process one, see
+    /// [`Link::memory_pair`]); `options.connect_url` is then only a label.
+    pub fn on_link(options: SitlOptions, link: Link) -> Result<Self, SitlError> {
         let timing = options.check()?;
         let encounter = &options.encounter;
         let frame = encounter.local_frame()?;
@@ -173,17 +185,6 @@ impl Engine {
             },
         })?;
 
-        let link = Link::open(
-            &options.connect_url,
-            LinkOptions {
-                signing: options.signing.clone(),
-                ..LinkOptions::new(Identity {
-                    system_id: AUTOPILOT_SYSTEM_ID,
-                    component_id: AUTOPILOT_COMPONENT_ID,
-                })
-            },
-        )
-        .await?;
         let clock = SimClock::default();
         let tlog = match &options.tlog {
             Some(path) => {

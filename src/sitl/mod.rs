@@ -141,6 +141,7 @@ mod autopilot;
 mod clock;
 mod engine;
 pub mod faults;
+pub mod flight;
 pub mod ground_station;
 mod guidance;
 mod inbox;
@@ -493,6 +494,29 @@ impl Sitl {
         Ok(Sitl {
             engine: engine::Engine::new(options).await?,
         })
+    }
+
+    /// Checks `options` and builds the models on `link`, already open: the
+    /// simulator's end of [`crate::link::Link::memory_pair`] for an
+    /// in-process flight. The link's identity should be the autopilot's
+    /// ([`AUTOPILOT_SYSTEM_ID`] / [`AUTOPILOT_COMPONENT_ID`]) and its signing
+    /// `options.signing`.
+    pub fn on_link(options: SitlOptions, link: crate::link::Link) -> Result<Sitl, SitlError> {
+        Ok(Sitl {
+            engine: engine::Engine::on_link(options, link)?,
+        })
+    }
+
+    /// The link options the simulator speaks with: the autopilot's ids and
+    /// `signing`.
+    pub fn link_options(signing: Option<Signing>) -> crate::link::LinkOptions {
+        crate::link::LinkOptions {
+            signing,
+            ..crate::link::LinkOptions::new(crate::link::Identity {
+                system_id: AUTOPILOT_SYSTEM_ID,
+                component_id: AUTOPILOT_COMPONENT_ID,
+            })
+        }
     }
 
     /// The local address of the link's socket (UDP, `tcpin`).
