@@ -888,8 +888,14 @@ impl fmt::Display for Autopilot {
 impl FromStr for Autopilot {
     type Err = UnknownNameError;
 
+    /// Also `copter` and `plane`, the short names `evaluate --autopilot`
+    /// takes.
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        parse_name("autopilot", s, &Autopilot::ALL, Autopilot::as_str)
+        match s {
+            "copter" => Ok(Autopilot::ArdupilotCopter),
+            "plane" => Ok(Autopilot::ArdupilotPlane),
+            _ => parse_name("autopilot", s, &Autopilot::ALL, Autopilot::as_str),
+        }
     }
 }
 

@@ -21,9 +21,10 @@
 //! shards merge into the report of a single run (all but the wall times, which
 //! are measurements).
 
-use crate::config::{ControllerConfig, Variant};
+use crate::config::{Config, ControllerConfig, Variant};
 use crate::encounter::Encounter;
 use crate::sim::{self, Percentiles, RunResult, SimOptions};
+use crate::sitl::flight::{FlightError, RunSpec, fly_in_process};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -39,13 +40,13 @@ pub enum EvaluateError {
     /// An encounter file could not be read.
     #[error(transparent)]
     Encounter(#[from] crate::config::ConfigError),
-    /// A simulation could not be set up.
+    /// A flight could not be flown.
     #[error("{file}: {source}")]
-    Sim {
+    Flight {
         /// The encounter.
         file: String,
         /// Why.
-        source: crate::sim::SimError,
+        source: FlightError,
     },
     /// A shard specification is not `K/N` with `1 <= K <= N`.
     #[error("--shard must be K/N with 1 <= K <= N (got '{0}')")]
@@ -99,6 +100,24 @@ pub struct Row {
     pub slack_steps: usize,
     /// Every solve time, ms (kept so that shards merge exactly).
     pub solve_ms: Vec<f64>,
+    /// Time under guided control, s.
+    #[serde(default)]
+    pub guided_s: f64,
+    /// Stretches under guided control.
+    #[serde(default)]
+    pub engagements: usize,
+    /// Engagements the daemon ended by handing back.
+    #[serde(default)]
+    pub hand_backs: u64,
+    /// Times the daemon handed the aircraft to its failsafe.
+    #[serde(default)]
+    pub failsafes: u64,
+    /// Times it stood down for someone else's command.
+    #[serde(default)]
+    pub stand_downs: u64,
+    /// The autopilot's mode at the end of the run.
+    #[serde(default)]
+    pub final_mode: String,
 }
 
 impl Row {
@@ -144,6 +163,24 @@ pub struct VariantMetrics {
     pub fallbacks: usize,
     /// Slack steps.
     pub slack_steps: usize,
+    /// Mean time under guided control per encounter, s.
+    #[serde(default)]
+    pub guided_s_mean: f64,
+    /// Mean engagements per encounter.
+    #[serde(default)]
+    pub engagements_mean: f64,
+    /// Hand-backs over all encounters.
+    #[serde(default)]
+    pub hand_backs: u64,
+    /// Failsafes over all encounters.
+    #[serde(default)]
+    pub failsafes: u64,
+    /// Stand-downs over all encounters.
+    #[serde(default)]
+    pub stand_downs: u64,
+    /// Encounters that ended with the autopilot still in GUIDED / OFFBOARD.
+    #[serde(default)]
+    pub ended_guided: usize,
 }
 
 /// A whole evaluation (or one shard of it).
@@ -157,6 +194,15 @@ pub struct Evaluation {
     pub encounters_per_s: f64,
     /// Which shard this is (`K/N`), `None` for a whole run or a merge.
     pub shard: Option<String>,
+    /// The autopilot every variant was flown by.
+    #[serde(default)]
+    pub autopilot: crate::config::Autopilot,
+    /// How the traffic flew.
+    #[serde(default)]
+    pub traffic_model: crate::sitl::TrafficModel,
+    /// The wind.
+    #[serde(default)]
+    pub wind: crate::sitl::wind::WindSpec,
     /// Metrics per variant.
     pub variants: BTreeMap<Variant, VariantMetrics>,
     /// Every encounter and variant.
@@ -172,8 +218,27 @@ pub struct EvaluateOptions {
     pub jobs: usize,
     /// `(K, N)`: this machine runs share K of N.
     pub shard: Option<(usize, usize)>,
-    /// Controller settings the encounters' own tables override.
-    pub base: ControllerConfig,
+    /// The daemon's configuration; the encounters' own `[controller]`
+    /// tables override its controller settings.
+    pub config: Config,
+    /// The autopilot every variant is flown by.
+    pub autopilot: crate::config::Autopilot,
+    /// How the traffic flies.
+    pub traffic_model: crate::sitl::TrafficModel,
+    /// The wind.
+    pub wind: crate::sitl::wind::WindSpec,
+}
+
+impl EvaluateOptions {
+    /// The spec of one run.
+    fn spec(&self, variant: Variant, seed: u64) -> RunSpec {
+        RunSpec {
+            autopilot: self.autopilot,
+            traffic_model: self.traffic_model,
+            wind: self.wind,
+            ..RunSpec::new(variant, seed)
+        }
+    }
 }
 
 /// Parse `K/N`.
@@ -265,11 +330,8 @@ fn row_of(
     nominal_length: f64,
 ) -> Row {
     let limits = enc.ownship.limits();
-    let alerted = match variant {
-        Variant::None => false,
-        Variant::Perpendicular => r.avoiding_steps > 0,
-        _ => r.conflict_steps > 0,
-    };
+    // The alert is what the operator sees: the daemon took control.
+    let alerted = !r.engagements.is_empty();
     Row {
         encounter: name.to_owned(),
         variant,
@@ -290,6 +352,12 @@ fn row_of(
             .iter()
             .filter_map(|s| s.solve.as_ref().map(|x| (x.wall_ms * 1e3).round() / 1e3))
             .collect(),
+        guided_s: r.guided_s,
+        engagements: r.engagements.len(),
+        hand_backs: r.hand_backs,
+        failsafes: r.failsafes,
+        stand_downs: r.stand_downs,
+        final_mode: r.final_mode.clone(),
     }
 }
 
@@ -343,15 +411,12 @@ pub fn evaluate(
             .map(|&(i, variant)| {
                 let (name, enc) = &encounters[i];
                 let seed = seed_of(name);
-                let so = SimOptions {
-                    variant,
-                    seed,
-                    ..SimOptions::default()
-                };
-                let r = sim::run(enc, &opts.base, &so).map_err(|source| EvaluateError::Sim {
-                    file: name.clone(),
-                    source,
-                })?;
+                let flight = fly_in_process(opts.spec(variant, seed).options(enc, &opts.config))
+                    .map_err(|source| EvaluateError::Flight {
+                        file: name.clone(),
+                        source,
+                    })?;
+                let r = flight.run_result(enc);
                 progress.inc(1);
                 Ok(row_of(name, enc, variant, seed, &r, nominal[i]))
             })
@@ -372,6 +437,9 @@ pub fn evaluate(
     let elapsed = started.elapsed().as_secs_f64();
     let mut e = summarize(rows, elapsed);
     e.shard = opts.shard.map(|(k, n)| format!("{k}/{n}"));
+    e.autopilot = opts.autopilot;
+    e.traffic_model = opts.traffic_model;
+    e.wind = opts.wind;
     Ok(e)
 }
 
@@ -445,6 +513,15 @@ pub fn summarize(mut rows: Vec<Row>, elapsed_s: f64) -> Evaluation {
                     solve_ms: Percentiles::of(&solve),
                     fallbacks: rs.iter().map(|r| r.fallbacks).sum(),
                     slack_steps: rs.iter().map(|r| r.slack_steps).sum(),
+                    guided_s_mean: rs.iter().map(|r| r.guided_s).sum::<f64>() / n,
+                    engagements_mean: rs.iter().map(|r| r.engagements as f64).sum::<f64>() / n,
+                    hand_backs: rs.iter().map(|r| r.hand_backs).sum(),
+                    failsafes: rs.iter().map(|r| r.failsafes).sum(),
+                    stand_downs: rs.iter().map(|r| r.stand_downs).sum(),
+                    ended_guided: rs
+                        .iter()
+                        .filter(|r| r.final_mode == "GUIDED" || r.final_mode == "OFFBOARD")
+                        .count(),
                 },
             )
         })
@@ -458,6 +535,9 @@ pub fn summarize(mut rows: Vec<Row>, elapsed_s: f64) -> Evaluation {
             0.0
         },
         shard: None,
+        autopilot: crate::config::Autopilot::default(),
+        traffic_model: crate::sitl::TrafficModel::default(),
+        wind: crate::sitl::wind::WindSpec::CALM,
         variants,
         rows,
     }
@@ -467,6 +547,17 @@ pub fn summarize(mut rows: Vec<Row>, elapsed_s: f64) -> Evaluation {
 /// elapsed time is the longest shard's: they ran side by side).
 pub fn merge(parts: Vec<Evaluation>) -> Result<Evaluation, EvaluateError> {
     let elapsed = parts.iter().map(|p| p.elapsed_s).fold(0.0, f64::max);
+    let world = |p: &Evaluation| (p.autopilot, p.traffic_model, p.wind);
+    if let Some(first) = parts.first()
+        && let Some(other) = parts.iter().find(|p| world(p) != world(first))
+    {
+        return Err(EvaluateError::Mismatch(format!(
+            "shards flown in different worlds: {:?} and {:?}",
+            world(first),
+            world(other)
+        )));
+    }
+    let first_world = parts.first().map(world);
     let mut seen = std::collections::BTreeSet::new();
     let mut rows = Vec::new();
     for p in parts {
@@ -480,7 +571,13 @@ pub fn merge(parts: Vec<Evaluation>) -> Result<Evaluation, EvaluateError> {
             rows.push(r);
         }
     }
-    Ok(summarize(rows, elapsed))
+    let mut e = summarize(rows, elapsed);
+    if let Some((autopilot, traffic_model, wind)) = first_world {
+        e.autopilot = autopilot;
+        e.traffic_model = traffic_model;
+        e.wind = wind;
+    }
+    Ok(e)
 }
 
 #[cfg(test)]
@@ -511,6 +608,12 @@ pub struct Summary<'a> {
     pub encounters_per_s: f64,
     /// Shard, if one.
     pub shard: &'a Option<String>,
+    /// The autopilot every variant was flown by.
+    pub autopilot: crate::config::Autopilot,
+    /// How the traffic flew.
+    pub traffic_model: crate::sitl::TrafficModel,
+    /// The wind.
+    pub wind: crate::sitl::wind::WindSpec,
     /// Metrics per variant.
     pub variants: &'a BTreeMap<Variant, VariantMetrics>,
 }
@@ -523,6 +626,9 @@ impl Evaluation {
             elapsed_s: self.elapsed_s,
             encounters_per_s: self.encounters_per_s,
             shard: &self.shard,
+            autopilot: self.autopilot,
+            traffic_model: self.traffic_model,
+            wind: self.wind,
             variants: &self.variants,
         }
     }
@@ -530,16 +636,30 @@ impl Evaluation {
     /// A Markdown table of the metrics.
     pub fn table(&self) -> String {
         let mut s = format!(
-            "{} encounters in {:.1} s ({:.2} encounters/s)\n\n",
-            self.encounters, self.elapsed_s, self.encounters_per_s
+            "{} encounters in {:.1} s ({:.2} encounters/s), flown by {} with {} traffic{}\n\n",
+            self.encounters,
+            self.elapsed_s,
+            self.encounters_per_s,
+            self.autopilot,
+            self.traffic_model,
+            if self.wind.is_calm() {
+                String::new()
+            } else {
+                format!(
+                    " in wind {:.1} m/s from {:.0} deg (gusts {:.1} m/s)",
+                    self.wind.speed_mps, self.wind.from_deg, self.wind.gust_mps
+                )
+            }
         );
-        s.push_str("| variant | LoS | LoS rate | NMAC rate | risk ratio | alert rate | unnecessary alerts | reached | path overhead | time overhead | min sep m | solve p50 / p99 / max ms | fallbacks | slack |\n");
-        s.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+        s.push_str("| variant | LoS | LoS rate | NMAC rate | risk ratio | alert rate | unnecessary alerts | reached | path overhead | time overhead | min sep m | solve p50 / p99 / max ms | fallbacks | slack | guided s (mean) | engagements (mean) | hand-backs | failsafes | stand-downs | ended guided |\n");
+        s.push_str(
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        );
         let pct = |x: f64| format!("{:.1} %", 100.0 * x);
         let opt = |x: Option<f64>, f: &dyn Fn(f64) -> String| x.map_or("-".to_owned(), f);
         for (v, m) in &self.variants {
             s.push_str(&format!(
-                "| {v} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.2} / {:.2} / {:.2} | {} | {} |\n",
+                "| {v} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.2} / {:.2} / {:.2} | {} | {} | {:.1} | {:.2} | {} | {} | {} | {} |\n",
                 m.los,
                 pct(m.los_rate),
                 pct(m.nmac_rate),
@@ -554,7 +674,13 @@ impl Evaluation {
                 m.solve_ms.p99,
                 m.solve_ms.max,
                 m.fallbacks,
-                m.slack_steps
+                m.slack_steps,
+                m.guided_s_mean,
+                m.engagements_mean,
+                m.hand_backs,
+                m.failsafes,
+                m.stand_downs,
+                m.ended_guided
             ));
         }
         s
@@ -568,7 +694,7 @@ pub fn write_report(
     dir: &Path,
     e: &Evaluation,
     encounter_dir: Option<&Path>,
-    base: &ControllerConfig,
+    config: &Config,
 ) -> Result<Vec<PathBuf>, EvaluateError> {
     use crate::plot::{Colour, Figure, HLine, Series, Style};
     let io = |p: &Path, err: String| EvaluateError::Io {
@@ -584,12 +710,12 @@ pub fn write_report(
 
     let p = dir.join("rows.csv");
     let mut csv = String::from(
-        "encounter,variant,seed,intruders,min_separation_m,los,nmac,reached,time_to_target_s,path_length_m,nominal_length_m,alerted,fallbacks,slack_steps,solve_p50_ms,solve_p99_ms,solve_max_ms\n",
+        "encounter,variant,seed,intruders,min_separation_m,los,nmac,reached,time_to_target_s,path_length_m,nominal_length_m,alerted,fallbacks,slack_steps,solve_p50_ms,solve_p99_ms,solve_max_ms,guided_s,engagements,hand_backs,failsafes,stand_downs,final_mode\n",
     );
     for r in &e.rows {
         let pc = Percentiles::of(&r.solve_ms);
         csv.push_str(&format!(
-            "{},{},{},{},{:.3},{},{},{},{},{:.1},{:.1},{},{},{},{:.3},{:.3},{:.3}\n",
+            "{},{},{},{},{:.3},{},{},{},{},{:.1},{:.1},{},{},{},{:.3},{:.3},{:.3},{:.1},{},{},{},{},{}\n",
             r.encounter,
             r.variant,
             r.seed,
@@ -607,7 +733,13 @@ pub fn write_report(
             r.slack_steps,
             pc.p50,
             pc.p99,
-            pc.max
+            pc.max,
+            r.guided_s,
+            r.engagements,
+            r.hand_backs,
+            r.failsafes,
+            r.stand_downs,
+            r.final_mode
         ));
     }
     std::fs::write(&p, csv).map_err(|x| io(&p, x.to_string()))?;
@@ -701,14 +833,16 @@ pub fn write_report(
                 let Ok(enc) = Encounter::load(&path) else {
                     continue;
                 };
-                let so = SimOptions {
-                    variant: lead,
-                    seed: r.seed,
-                    ..SimOptions::default()
+                let spec = RunSpec {
+                    autopilot: e.autopilot,
+                    traffic_model: e.traffic_model,
+                    wind: e.wind,
+                    ..RunSpec::new(lead, r.seed)
                 };
-                let Ok(run) = sim::run(&enc, base, &so) else {
+                let Ok(flight) = fly_in_process(spec.options(&enc, config)) else {
                     continue;
                 };
+                let run = flight.run_result(&enc);
                 let own = vec![(
                     format!("{lead} ({:.0} m)", run.min_separation_m),
                     run.own_track(),

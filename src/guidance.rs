@@ -171,6 +171,18 @@ impl GuidanceSettings {
         assess(&nominal, sets, self.conflict_threshold_m(), self.dt)
     }
 
+    /// Whether always-on guidance wants control at `snapshot`: while there
+    /// is a mission to fly and its last waypoint is not yet reached (then
+    /// the autopilot finishes the mission, as the paper's run ends there).
+    pub fn always_on_at(&self, snapshot: &Snapshot) -> bool {
+        self.policy == Policy::AlwaysOn
+            && match snapshot.route.as_slice() {
+                [] => false,
+                [last] => snapshot.own.distance_to(last) > crate::world::ARRIVAL_RADIUS_M,
+                _ => true,
+            }
+    }
+
     /// True when `custom_mode` is one control may be taken from.
     pub fn may_engage_from(&self, flavour: Autopilot, custom_mode: u32) -> bool {
         flavour::mode_of(flavour, custom_mode) != FlightMode::Guided
@@ -248,6 +260,8 @@ pub struct GuidanceCounters {
     pub stand_downs: u64,
     /// Failsafes entered.
     pub failsafes: u64,
+    /// Engagements ended by handing back (clear of conflict, or disabled).
+    pub hand_backs: u64,
     /// Failsafes that ended with the heartbeat showing the autopilot out of
     /// the guided mode.
     pub failsafes_confirmed: u64,
@@ -466,6 +480,7 @@ impl Guidance {
         if matches!(self.phase, Phase::Engaging | Phase::Engaged) {
             info!("guidance: disabled while in control: handing back");
             self.events.push(GuidanceEvent::HandedBack { at_ms: t_ms });
+            self.counters.hand_backs += 1;
             self.phase = Phase::HandingBack;
             self.request = None;
             self.send_hand_back(resume_seq, t_ms, &mut out);
@@ -495,8 +510,7 @@ impl Guidance {
         let mut out = Vec::new();
         // The paper's controller flies every step: while there is a mission
         // to fly, always-on guidance treats each step as one to hold.
-        let always = self.settings.policy == Policy::AlwaysOn && !snapshot.route.is_empty();
-        let conflict = assessment.conflict() || always;
+        let conflict = assessment.conflict() || self.settings.always_on_at(snapshot);
         if !conflict && self.latched {
             info!("guidance: the conflict we stood down from has cleared");
             self.latched = false;
@@ -821,8 +835,7 @@ impl Guidance {
         t_ms: u64,
         out: &mut Vec<MavMessage>,
     ) {
-        let conflict = assessment.conflict()
-            || (self.settings.policy == Policy::AlwaysOn && !snapshot.route.is_empty());
+        let conflict = assessment.conflict() || self.settings.always_on_at(snapshot);
         let mode = snapshot
             .autopilot
             .map(|a| flavour::mode_of(self.flavour, a.custom_mode));
@@ -891,6 +904,7 @@ impl Guidance {
             resume_seq.map_or_else(String::new, |s| format!(" to the mission at item {s}"))
         );
         self.events.push(GuidanceEvent::HandedBack { at_ms: t_ms });
+        self.counters.hand_backs += 1;
         self.phase = Phase::HandingBack;
         self.request = None;
         self.send_hand_back(resume_seq, t_ms, out);

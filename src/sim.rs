@@ -175,6 +175,19 @@ pub struct RunResult {
     pub first_conflict_s: Option<f64>,
     /// Steps the perpendicular baseline spent avoiding.
     pub avoiding_steps: usize,
+    /// Stretches under guided control (GUIDED / OFFBOARD), as the
+    /// simulator's autopilot flew them; always-on or own-loop runs: none.
+    pub engagements: Vec<crate::sitl::Engagement>,
+    /// Time under guided control, s.
+    pub guided_s: f64,
+    /// Times the daemon handed the aircraft to its failsafe.
+    pub failsafes: u64,
+    /// Times it stood down for someone else's command.
+    pub stand_downs: u64,
+    /// Engagements it ended by handing back.
+    pub hand_backs: u64,
+    /// The autopilot's mode at the end.
+    pub final_mode: String,
     /// Every step of the run.
     #[serde(skip)]
     pub steps: Vec<StepRecord>,
@@ -573,6 +586,12 @@ impl Simulation {
             conflict_steps: self.conflict_steps,
             first_conflict_s: self.first_conflict_s,
             avoiding_steps: self.avoiding_steps,
+            engagements: Vec::new(),
+            guided_s: 0.0,
+            failsafes: 0,
+            stand_downs: 0,
+            hand_backs: 0,
+            final_mode: String::new(),
             steps: self.steps,
             snapshots: self.snapshots,
             intruder_nominal: self.intruder_nominal,

@@ -148,7 +148,8 @@ pub fn dubins(a: &DubinsArgs) -> Result<()> {
 pub struct SimulateArgs {
     /// Encounter file, or the name of a built-in one (e.g. `paper-crossing`).
     scenario: String,
-    /// Controller: tree, classic, no-intent or none.
+    /// Controller: tree, classic, no-intent, perpendicular or none (the
+    /// daemon switched off).
     #[arg(long, default_value = "tree")]
     variant: String,
     /// Number of Monte Carlo runs (seeds S, S+1, ...).
@@ -170,9 +171,27 @@ pub struct SimulateArgs {
     #[arg(long)]
     json: bool,
     /// Write every MPC problem of the first run as `intentcas solve` JSON
-    /// files into this directory (for replaying solves and solver comparisons).
+    /// files into this directory (for replaying solves and solver
+    /// comparisons). These runs fly the paper's own loop (`src/sim.rs`),
+    /// whose controller state the dump needs, not the daemon.
     #[arg(long)]
     dump_problems: Option<PathBuf>,
+    /// Autopilot the simulator flies as: copter (ArduCopter), plane
+    /// (ArduPlane) or px4.
+    #[arg(long, default_value = "copter")]
+    autopilot: intentcas::config::Autopilot,
+    /// How the traffic flies its route: paper (open loop, the paper's) or
+    /// autopilot (path following that corrects drift and wind).
+    #[arg(long, default_value = "paper")]
+    traffic_model: intentcas::sitl::TrafficModel,
+    /// Wind on the own aircraft and the traffic: `SPEED@FROM[+GUST]` (m/s,
+    /// degrees it blows from, gust standard deviation m/s).
+    #[arg(long, default_value = "calm", value_name = "SPEED@FROM[+GUST]")]
+    wind: intentcas::sitl::wind::WindSpec,
+    /// When the daemon takes control: on-conflict (the daemon's) or
+    /// always-on (the paper's controller, flown every step).
+    #[arg(long, default_value = "on-conflict")]
+    policy: intentcas::config::Policy,
 }
 
 /// The daemon configuration in `path`, or the built-in defaults without one.
@@ -196,20 +215,42 @@ pub fn simulate(a: &SimulateArgs) -> Result<()> {
         bail!("--disturbance-scale must be >= 0");
     }
     let encounter = load_encounter(&a.scenario)?;
-    let base = load_config(a.config.as_deref())?.controller;
+    let config = load_config(a.config.as_deref())?;
+    let base = config.controller.clone();
     let progress = report::progress_bar(a.runs, "simulate");
     let mut runs = Vec::with_capacity(a.runs as usize);
     for i in 0..a.runs {
-        let opts = SimOptions {
-            variant,
-            seed: a.seed.wrapping_add(i),
-            disturbance_scale: a.disturbance_scale,
-            snapshot_times: Vec::new(),
-            ..SimOptions::default()
-        };
-        let r = match (&a.dump_problems, i) {
-            (Some(dir), 0) => run_dumping(&encounter, &base, &opts, dir)?,
-            _ => sim::run(&encounter, &base, &opts).context("simulate")?,
+        let seed = a.seed.wrapping_add(i);
+        let r = match &a.dump_problems {
+            Some(dir) => {
+                let opts = SimOptions {
+                    variant,
+                    seed,
+                    disturbance_scale: a.disturbance_scale,
+                    snapshot_times: Vec::new(),
+                    ..SimOptions::default()
+                };
+                if i == 0 {
+                    run_dumping(&encounter, &base, &opts, dir)?
+                } else {
+                    sim::run(&encounter, &base, &opts).context("simulate")?
+                }
+            }
+            None => {
+                let spec = intentcas::sitl::flight::RunSpec {
+                    variant,
+                    seed,
+                    autopilot: a.autopilot,
+                    traffic_model: a.traffic_model,
+                    wind: a.wind,
+                    policy: a.policy,
+                    disturbance_scale: a.disturbance_scale,
+                };
+                let flight =
+                    intentcas::sitl::flight::fly_in_process(spec.options(&encounter, &config))
+                        .map_err(|e| anyhow::anyhow!("simulate: {e}"))?;
+                flight.run_result(&encounter)
+            }
         };
         runs.push(r);
         progress.inc(1);
@@ -332,6 +373,17 @@ pub struct EvaluateArgs {
     /// Print one JSON object on stdout.
     #[arg(long)]
     json: bool,
+    /// Autopilot every variant is flown by: copter (ArduCopter), plane
+    /// (ArduPlane) or px4.
+    #[arg(long, default_value = "copter")]
+    autopilot: intentcas::config::Autopilot,
+    /// How the traffic flies: autopilot (path following that corrects
+    /// drift and wind) or paper (the paper's open loop).
+    #[arg(long, default_value = "autopilot")]
+    traffic_model: intentcas::sitl::TrafficModel,
+    /// Wind on the own aircraft and the traffic: `SPEED@FROM[+GUST]`.
+    #[arg(long, default_value = "calm", value_name = "SPEED@FROM[+GUST]")]
+    wind: intentcas::sitl::wind::WindSpec,
 }
 
 /// `intentcas evaluate merge`.
@@ -365,7 +417,7 @@ pub fn evaluate(a: &EvaluateArgs) -> Result<()> {
         }
         let merged = ev::merge(all)?;
         if let Some(dir) = out {
-            ev::write_report(dir, &merged, None, &ControllerConfig::default())?;
+            ev::write_report(dir, &merged, None, &Config::default())?;
         }
         if *json {
             println!("{}", serde_json::to_string(&merged.summary())?);
@@ -391,19 +443,22 @@ pub fn evaluate(a: &EvaluateArgs) -> Result<()> {
     }
     let shard = a.shard.as_deref().map(ev::parse_shard).transpose()?;
     let files = ev::encounter_files(spec)?;
-    let base = load_config(a.config.as_deref())?.controller;
+    let config = load_config(a.config.as_deref())?;
     let opts = ev::EvaluateOptions {
         variants,
         jobs: a.jobs,
         shard,
-        base: base.clone(),
+        config: config.clone(),
+        autopilot: a.autopilot,
+        traffic_model: a.traffic_model,
+        wind: a.wind,
     };
     let bar = report::progress_bar(2, "evaluate");
     let e = ev::evaluate(&files, &opts, &bar)?;
     bar.finish_and_clear();
     if let Some(dir) = &a.out {
         let enc_dir = files.first().and_then(|f| f.parent());
-        ev::write_report(dir, &e, enc_dir, &base)?;
+        ev::write_report(dir, &e, enc_dir, &config)?;
     }
     if a.json {
         println!("{}", serde_json::to_string(&e.summary())?);

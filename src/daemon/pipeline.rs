@@ -396,9 +396,7 @@ impl Pipeline {
                     }
                     let holds = self.guidance.holds_control();
                     let solve = !snapshot.observations.is_empty() || holds;
-                    let settings = self.guidance.settings();
-                    let always = settings.policy == crate::config::Policy::AlwaysOn
-                        && !snapshot.route.is_empty();
+                    let always = self.guidance.settings().always_on_at(&snapshot);
                     let may_engage = self.guidance.enabled();
                     self.in_flight = Some(boundary);
                     out.step = Some(StepRequest {

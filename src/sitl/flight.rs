@@ -122,6 +122,29 @@ pub struct Flight {
     pub daemon: DaemonReport,
     /// Every control step the daemon completed, in order.
     pub steps: Vec<StepLog>,
+    /// The daemon's control period, ms.
+    pub control_period_ms: u64,
+}
+
+/// Each intruder's nominal (disturbance-free) path over `n` steps of `dt`,
+/// for the plots; empty where a route has no path.
+fn nominal_tracks(encounter: &Encounter, dt: f64, n: usize) -> Vec<Vec<crate::model::State>> {
+    encounter
+        .intruders
+        .iter()
+        .map(|i| {
+            crate::sim::route_schedule(
+                i.start_state(),
+                i.speed_mps,
+                i.limits().turn_rate_max,
+                &i.route_targets(),
+                dt,
+                n,
+            )
+            .map(|(_, path)| path)
+            .unwrap_or_default()
+        })
+        .collect()
 }
 
 #[derive(Default)]
@@ -176,6 +199,7 @@ pub async fn fly(
         mut run,
     } = options;
     let config = daemon_config(&config, &sitl.encounter, sitl.autopilot)?;
+    let control_period_ms = (config.controller.sample_time_s * 1000.0).round() as u64;
     run.stateless = true;
     let recorder = Arc::new(Recorder::default());
     run.observer = Some(recorder.clone());
@@ -225,6 +249,7 @@ pub async fn fly(
         sitl: sitl_report,
         daemon: daemon_report,
         steps,
+        control_period_ms,
     })
 }
 
@@ -241,4 +266,162 @@ pub fn fly_in_process(mut options: FlightOptions) -> Result<Flight, FlightError>
         .build()
         .map_err(|e| FlightError::Runtime(format!("cannot build a runtime: {e}")))?;
     runtime.block_on(fly(options, std::future::pending::<()>()))
+}
+
+impl Flight {
+    /// The flight as `simulate` and `evaluate` report a run: one record per
+    /// control step of what the simulator's autopilot flew (the truth), with
+    /// the daemon's plan report of that step, and what the daemon did.
+    ///
+    /// Separation is the simulator's, at every physics tick; the path length
+    /// and the time to the target stop where the mission completed.
+    pub fn run_result(&self, encounter: &Encounter) -> crate::sim::RunResult {
+        use crate::sim::{Percentiles, RunResult, StepRecord};
+        let s = &self.sitl;
+        let dt_ms = self.control_period_ms.max(1);
+        let dt = dt_ms as f64 / 1000.0;
+        let mut guided_steps = 0;
+        let end_s = s.time_to_complete_s.unwrap_or(f64::INFINITY);
+        let mut path = 0.0;
+        let mut prev: Option<crate::model::State> = None;
+        let mut steps = Vec::new();
+        let mut logs = self.steps.iter().peekable();
+        for x in &s.trajectory {
+            if x.t_s <= end_s + 1e-9 {
+                if let Some(p) = prev {
+                    path += p.distance_to(&x.own);
+                }
+                prev = Some(x.own);
+            }
+            let t_ms = (x.t_s * 1000.0).round() as u64;
+            if t_ms % dt_ms != 0 {
+                continue;
+            }
+            if x.mode == super::FlightMode::Guided {
+                guided_steps += 1;
+            }
+            while logs.peek().is_some_and(|l| l.t_ms < t_ms) {
+                logs.next();
+            }
+            let solve = logs
+                .peek()
+                .filter(|l| l.t_ms == t_ms)
+                .and_then(|l| l.solve.clone());
+            steps.push(StepRecord {
+                t: x.t_s,
+                own: x.own,
+                input: crate::model::Input::new(x.speed, x.turn_rate),
+                intruders: x.intruders.clone(),
+                separations: x.intruders.iter().map(|q| x.own.distance_to(q)).collect(),
+                solve,
+            });
+        }
+        let solves: Vec<&SolveReport> =
+            self.steps.iter().filter_map(|l| l.solve.as_ref()).collect();
+        let count = |status| solves.iter().filter(|r| r.status == status).count();
+        let first_conflict = self.steps.iter().find(|l| l.conflict);
+        let g = &self.daemon.guidance;
+        let n = steps.len();
+        RunResult {
+            seed: s.seed,
+            min_separation_m: s.min_separation_m.unwrap_or(f64::INFINITY),
+            time_of_min_s: s.time_of_min_s.unwrap_or(0.0),
+            reached_target: s.mission_completed,
+            time_to_target_s: s.time_to_complete_s,
+            path_length_m: path,
+            solve_ms: Percentiles::of(&solves.iter().map(|r| r.wall_ms).collect::<Vec<_>>()),
+            fallbacks: count(crate::mpc::SolveStatus::Fallback),
+            slack_steps: count(crate::mpc::SolveStatus::Slack),
+            scp_iterations: solves.iter().map(|r| r.scp_iterations).sum(),
+            clarabel_iterations: solves
+                .iter()
+                .map(|r| u64::from(r.clarabel_iterations))
+                .sum(),
+            conflict_steps: self.steps.iter().filter(|l| l.conflict).count(),
+            first_conflict_s: first_conflict.map(|l| l.t_ms as f64 / 1000.0),
+            avoiding_steps: guided_steps,
+            engagements: s.engagements.clone(),
+            guided_s: s.guided_s,
+            failsafes: g.failsafes,
+            stand_downs: g.stand_downs,
+            hand_backs: g.hand_backs,
+            final_mode: s.final_mode_name.clone(),
+            steps,
+            snapshots: Vec::new(),
+            intruder_nominal: nominal_tracks(encounter, dt, n),
+            own_nominal: crate::control::nominal_plan(
+                encounter.ownship.start_state(),
+                &encounter.ownship.mission_targets(),
+                &encounter.ownship.limits(),
+                dt,
+                n,
+            )
+            .map(|p| p.states)
+            .unwrap_or_default(),
+        }
+    }
+}
+
+/// One run of `simulate` or `evaluate`: who flies and in what world.
+#[derive(Debug, Clone)]
+pub struct RunSpec {
+    /// The controller; `none` is the daemon disabled (`CAS_ENABLE` 0: it
+    /// watches and advises, never takes control), `perpendicular` the
+    /// baseline flown by the daemon.
+    pub variant: crate::config::Variant,
+    /// Seed of the traffic's disturbance, the wind and the ADS-B effects.
+    pub seed: u64,
+    /// The autopilot the simulator speaks as.
+    pub autopilot: Autopilot,
+    /// How the traffic flies.
+    pub traffic_model: super::TrafficModel,
+    /// The wind.
+    pub wind: super::wind::WindSpec,
+    /// When the daemon takes control.
+    pub policy: crate::config::Policy,
+    /// Scale on every intruder's disturbance bound.
+    pub disturbance_scale: f64,
+}
+
+impl RunSpec {
+    /// `variant` seeded `seed` on ArduCopter, the paper's traffic, calm air,
+    /// on conflict.
+    pub fn new(variant: crate::config::Variant, seed: u64) -> Self {
+        Self {
+            variant,
+            seed,
+            autopilot: Autopilot::default(),
+            traffic_model: super::TrafficModel::Paper,
+            wind: super::wind::WindSpec::CALM,
+            policy: crate::config::Policy::OnConflict,
+            disturbance_scale: 1.0,
+        }
+    }
+
+    /// The flight of `encounter` with `config`'s daemon under this spec.
+    pub fn options(&self, encounter: &Encounter, config: &Config) -> FlightOptions {
+        use crate::config::Variant;
+        let mut encounter = encounter.clone();
+        for i in &mut encounter.intruders {
+            i.disturbance_dps *= self.disturbance_scale;
+        }
+        let mut options = FlightOptions::new(encounter);
+        options.config = config.clone();
+        let c = &mut options.config;
+        c.guidance.policy = self.policy;
+        match self.variant {
+            Variant::None => {
+                // The same daemon, switched off: it predicts and advises
+                // with the tree, and never takes control.
+                c.controller.variant = Variant::Tree;
+                c.guidance.enabled = false;
+            }
+            v => c.controller.variant = v,
+        }
+        options.sitl.seed = self.seed;
+        options.sitl.autopilot = self.autopilot;
+        options.sitl.traffic_model = self.traffic_model;
+        options.sitl.wind = self.wind;
+        options
+    }
 }
