@@ -1,4 +1,7 @@
-//! The paper's simulation figures, regenerated from our own runs:
+//! The paper's simulation figures, regenerated from our own runs: the
+//! daemon with the paper's always-on policy (`guidance.policy =
+//! "always-on"`), flown in-process by the simulator's ArduCopter through the
+//! paper's open-loop traffic ([`crate::sitl::flight`]):
 //!
 //! - (a) own trajectories for `none`, `classic` and `tree` with the intruder,
 //!   its Dubins path and the target area (paper-crossing, nominal run);
@@ -11,12 +14,13 @@
 //! - (f) their distances over time;
 //! - (g) the own inputs `v`, `u` of those runs with their bounds.
 
-use crate::config::{ControllerConfig, Variant};
+use crate::config::{Config, Policy, Variant};
 use crate::encounter::Encounter;
 use crate::model::State;
 use crate::plot::{Circle, Colour, Figure, Series, Style, save_panels_svg};
 use crate::report::{ReportError, input_figures, north_east, separation_figure, trajectory_figure};
-use crate::sim::{self, RunResult, SimError, SimOptions};
+use crate::sim::RunResult;
+use crate::sitl::flight::{FlightError, RunSpec, fly_in_process};
 use std::path::{Path, PathBuf};
 use thiserror::Error;
 
@@ -26,9 +30,9 @@ pub const SNAPSHOT_TIMES: [f64; 2] = [35.0, 57.0];
 /// Errors making the figures.
 #[derive(Debug, Error)]
 pub enum FigureError {
-    /// A simulation failed.
+    /// A flight failed.
     #[error(transparent)]
-    Sim(#[from] SimError),
+    Flight(#[from] FlightError),
     /// A file could not be written.
     #[error(transparent)]
     Report(#[from] ReportError),
@@ -37,19 +41,30 @@ pub enum FigureError {
     Plot(#[from] crate::plot::PlotError),
 }
 
-fn nominal(enc: &Encounter, variant: Variant, snapshots: bool) -> Result<RunResult, SimError> {
-    let opts = SimOptions {
-        variant,
-        seed: 0,
-        disturbance_scale: 0.0,
-        snapshot_times: if snapshots {
-            SNAPSHOT_TIMES.to_vec()
-        } else {
-            Vec::new()
-        },
-        ..SimOptions::default()
+/// One run of the paper's controller: the daemon with the always-on
+/// policy, on ArduCopter, through the paper's open-loop traffic in calm
+/// air (the figures are the paper's, so is its world).
+fn paper_run(
+    enc: &Encounter,
+    variant: Variant,
+    seed: u64,
+    disturbance_scale: f64,
+    snapshots: bool,
+) -> Result<RunResult, FlightError> {
+    let spec = RunSpec {
+        policy: Policy::AlwaysOn,
+        disturbance_scale,
+        ..RunSpec::new(variant, seed)
     };
-    sim::run(enc, &ControllerConfig::default(), &opts)
+    let mut options = spec.options(enc, &Config::default());
+    if snapshots {
+        options.snapshot_times = SNAPSHOT_TIMES.to_vec();
+    }
+    Ok(fly_in_process(options)?.run_result(enc))
+}
+
+fn nominal(enc: &Encounter, variant: Variant, snapshots: bool) -> Result<RunResult, FlightError> {
+    paper_run(enc, variant, 0, 0.0, snapshots)
 }
 
 /// Figure (c): one panel per snapshot.
@@ -215,14 +230,13 @@ pub fn paper_figures(
     // (e)-(g): Monte Carlo.
     let mut mc = Vec::new();
     for i in 0..runs {
-        let opts = SimOptions {
-            variant: Variant::Tree,
-            seed: first_seed.wrapping_add(i),
-            disturbance_scale: 1.0,
-            snapshot_times: Vec::new(),
-            ..SimOptions::default()
-        };
-        mc.push(sim::run(crossing, &ControllerConfig::default(), &opts)?);
+        mc.push(paper_run(
+            crossing,
+            Variant::Tree,
+            first_seed.wrapping_add(i),
+            1.0,
+            false,
+        )?);
     }
     let mut fe = Figure::north_east_map(&format!("(e) {runs} Monte Carlo runs, scenario-tree MPC"));
     for (i, r) in mc.iter().enumerate() {

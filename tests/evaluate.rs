@@ -1,6 +1,6 @@
 //! Evaluation: metrics, determinism, sharding and merging.
 
-use intentcas::config::{ControllerConfig, Variant};
+use intentcas::config::{Config, ControllerConfig, Variant};
 use intentcas::evaluate::{self, EvaluateOptions, Evaluation};
 use std::path::PathBuf;
 
@@ -8,18 +8,33 @@ fn files() -> Vec<PathBuf> {
     evaluate::encounter_files(concat!(env!("CARGO_MANIFEST_DIR"), "/config/scenarios")).unwrap()
 }
 
-fn run(variants: &[Variant], shard: Option<(usize, usize)>) -> Evaluation {
-    let opts = EvaluateOptions {
+/// The daemon flown by ArduCopter through the paper's traffic in calm air.
+fn options(variants: &[Variant]) -> EvaluateOptions {
+    EvaluateOptions {
         variants: variants.to_vec(),
         jobs: 2,
+        shard: None,
+        config: Config::default(),
+        autopilot: intentcas::config::Autopilot::ArdupilotCopter,
+        traffic_model: intentcas::sitl::TrafficModel::Paper,
+        wind: intentcas::sitl::wind::WindSpec::CALM,
+    }
+}
+
+fn run(variants: &[Variant], shard: Option<(usize, usize)>) -> Evaluation {
+    let opts = EvaluateOptions {
         shard,
         // The runs are compared result for result; a solve that runs into
         // its wall-clock budget on a loaded machine in one run and not in
         // another would tell them apart. No solve here comes near a minute.
-        base: ControllerConfig {
-            solve_budget_ms: 60_000,
-            ..ControllerConfig::default()
+        config: Config {
+            controller: ControllerConfig {
+                solve_budget_ms: 60_000,
+                ..ControllerConfig::default()
+            },
+            ..Config::default()
         },
+        ..options(variants)
     };
     evaluate::evaluate(&files(), &opts, &indicatif::ProgressBar::hidden()).unwrap()
 }
@@ -96,12 +111,7 @@ fn tree_keeps_rho_where_a_looping_prediction_lost_it() {
             path
         })
         .collect();
-    let opts = EvaluateOptions {
-        variants: vec![Variant::Tree],
-        jobs: 2,
-        shard: None,
-        base: ControllerConfig::default(),
-    };
+    let opts = options(&[Variant::Tree]);
     let e = evaluate::evaluate(&files, &opts, &indicatif::ProgressBar::hidden()).unwrap();
     for r in &e.rows {
         assert_eq!(r.rho_m, 150.0);

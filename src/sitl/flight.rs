@@ -84,6 +84,9 @@ pub struct FlightOptions {
     pub transport: Transport,
     /// How the daemon runs beyond its configuration.
     pub run: RunOptions,
+    /// Vehicle times (s) at which to keep the step's plan and every
+    /// predicted scenario, for the paper's figure (c).
+    pub snapshot_times: Vec<f64>,
 }
 
 impl FlightOptions {
@@ -96,6 +99,7 @@ impl FlightOptions {
             config: Config::default(),
             transport: Transport::InProcess,
             run: RunOptions::default(),
+            snapshot_times: Vec::new(),
         }
     }
 }
@@ -124,6 +128,35 @@ pub struct Flight {
     pub steps: Vec<StepLog>,
     /// The daemon's control period, ms.
     pub control_period_ms: u64,
+    /// The plans and scenarios at [`FlightOptions::snapshot_times`].
+    pub snapshots: Vec<crate::sim::Snapshot>,
+}
+
+/// The scenarios of each kept step, predicted again from what the daemon
+/// saw by a controller of the same settings (prediction is a pure function
+/// of the observations, so they are the ones the daemon planned against).
+fn snapshots(
+    config: &Config,
+    kept: Vec<(
+        f64,
+        Vec<crate::model::State>,
+        Vec<crate::control::Observation>,
+    )>,
+) -> Vec<crate::sim::Snapshot> {
+    let Ok(mut c) = daemon::pipeline::controller_for(config) else {
+        return Vec::new();
+    };
+    kept.into_iter()
+        .map(|(t, plan, observations)| crate::sim::Snapshot {
+            t,
+            plan,
+            scenarios: c
+                .predict(&observations)
+                .iter()
+                .map(|set| (0..set.len()).map(|j| set.scenario(j).to_vec()).collect())
+                .collect(),
+        })
+        .collect()
 }
 
 /// Each intruder's nominal (disturbance-free) path over `n` steps of `dt`,
@@ -150,6 +183,21 @@ fn nominal_tracks(encounter: &Encounter, dt: f64, n: usize) -> Vec<Vec<crate::mo
 #[derive(Default)]
 struct Recorder {
     steps: Mutex<Vec<StepLog>>,
+    /// Snapshot instants still wanted, vehicle ms, and the control period.
+    wanted: Vec<u64>,
+    period_ms: u64,
+    /// (t, plan, observations) at the wanted instants.
+    kept: Mutex<
+        Vec<(
+            f64,
+            Vec<crate::model::State>,
+            Vec<crate::control::Observation>,
+        )>,
+    >,
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
 impl StepObserver for Recorder {
@@ -160,10 +208,19 @@ impl StepObserver for Recorder {
             conflict: result.assessment.conflict(),
             avoiding: false,
         };
-        self.steps
-            .lock()
-            .unwrap_or_else(|poisoned| poisoned.into_inner())
-            .push(log);
+        lock(&self.steps).push(log);
+        if let Some(d) = &result.decision
+            && self
+                .wanted
+                .iter()
+                .any(|&w| w.abs_diff(request.t_ms) * 2 < self.period_ms)
+        {
+            lock(&self.kept).push((
+                request.t_ms as f64 / 1000.0,
+                d.plan.states.clone(),
+                request.snapshot.observations.clone(),
+            ));
+        }
     }
 }
 
@@ -197,11 +254,20 @@ pub async fn fly(
         config,
         transport,
         mut run,
+        snapshot_times,
     } = options;
     let config = daemon_config(&config, &sitl.encounter, sitl.autopilot)?;
     let control_period_ms = (config.controller.sample_time_s * 1000.0).round() as u64;
     run.stateless = true;
-    let recorder = Arc::new(Recorder::default());
+    let recorder = Arc::new(Recorder {
+        wanted: snapshot_times
+            .iter()
+            .map(|t| (t * 1000.0).round().max(0.0) as u64)
+            .collect(),
+        period_ms: control_period_ms.max(1),
+        ..Recorder::default()
+    });
+    let predictor_config = config.clone();
     run.observer = Some(recorder.clone());
     // The simulator waits for the daemon's first heartbeat, so that the
     // whole run is lockstepped and the same at any speed-up.
@@ -239,17 +305,14 @@ pub async fn fly(
         .await
         .map_err(|e| FlightError::Runtime(format!("the daemon's task failed: {e}")))??;
     let sitl_report = sitl_report?;
-    let steps = std::mem::take(
-        &mut *recorder
-            .steps
-            .lock()
-            .unwrap_or_else(|poisoned| poisoned.into_inner()),
-    );
+    let steps = std::mem::take(&mut *lock(&recorder.steps));
+    let kept = std::mem::take(&mut *lock(&recorder.kept));
     Ok(Flight {
         sitl: sitl_report,
         daemon: daemon_report,
         steps,
         control_period_ms,
+        snapshots: snapshots(&predictor_config, kept),
     })
 }
 
@@ -347,7 +410,7 @@ impl Flight {
             hand_backs: g.hand_backs,
             final_mode: s.final_mode_name.clone(),
             steps,
-            snapshots: Vec::new(),
+            snapshots: self.snapshots.clone(),
             intruder_nominal: nominal_tracks(encounter, dt, n),
             own_nominal: crate::control::nominal_plan(
                 encounter.ownship.start_state(),
