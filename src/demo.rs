@@ -11,16 +11,15 @@
 //! Units: SI; times in seconds of simulated (vehicle) time.
 
 use crate::config::{Autopilot, Config};
-use crate::daemon::{self, DaemonReport};
+use crate::daemon::DaemonReport;
 use crate::encounter::Encounter;
-use crate::link::Link;
 use crate::model::State;
 use crate::plot::{Colour, Figure, HLine, Series, Style};
 use crate::sim::Percentiles;
-use crate::sitl::{Sitl, SitlOptions, SitlReport};
+use crate::sitl::SitlReport;
+use crate::sitl::flight::{FlightOptions, Transport, fly};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
-use std::time::Duration;
 use thiserror::Error;
 
 /// Errors of the demo.
@@ -49,6 +48,9 @@ pub enum DemoError {
     /// The daemon task died.
     #[error("daemon task: {0}")]
     Join(String),
+    /// The flight could not be flown.
+    #[error(transparent)]
+    Flight(#[from] crate::sitl::flight::FlightError),
 }
 
 /// What to run.
@@ -206,43 +208,23 @@ fn io_err(p: &Path, e: impl std::fmt::Display) -> DemoError {
     }
 }
 
-/// Run the simulator and the daemon on loopback until the encounter ends.
+/// Run the simulator and the daemon on loopback until the encounter ends
+/// (or Ctrl-C): [`crate::sitl::flight::fly`] over real UDP.
 pub async fn run(opts: DemoOptions) -> Result<DemoReport, DemoError> {
     std::fs::create_dir_all(&opts.out).map_err(|e| io_err(&opts.out, e))?;
-    let mut config = opts.config.clone();
-    config.controller = opts.encounter.controller_config(&config.controller)?;
-    config.link.connect = "udpin:127.0.0.1:0".to_owned();
-    config.link.autopilot = opts.autopilot;
-    config.ownship.speed_mps = opts.encounter.ownship.speed_mps;
-    config.ownship.turn_rate_max_dps = opts.encounter.ownship.turn_rate_max_dps;
-    config.validate()?;
-    let link = Link::open(&config.link.connect, daemon::link_options(&config)?).await?;
-    let port = link
-        .local_addr()
-        .map(|a| a.port())
-        .ok_or_else(|| DemoError::Io {
-            path: config.link.connect.clone(),
-            message: "the daemon's socket has no local address".into(),
-        })?;
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let daemon = tokio::spawn(daemon::run_on_link(config, link, async move {
-        let _ = stop_rx.await;
-    }));
-
     let tlog = opts.out.join("demo.tlog");
-    let mut so = SitlOptions::new(opts.encounter.clone(), format!("udpout:127.0.0.1:{port}"));
-    so.autopilot = opts.autopilot;
-    so.speedup = opts.speedup;
-    so.seed = opts.seed;
-    so.tlog = Some(tlog.clone());
-    so.wait_for_daemon = Some(Duration::from_secs(10));
-    let sitl = Sitl::bind(so).await?;
+    let mut flight = FlightOptions::new(opts.encounter.clone());
+    flight.transport = Transport::Loopback;
+    flight.config = opts.config.clone();
+    flight.sitl.autopilot = opts.autopilot;
+    flight.sitl.speedup = opts.speedup;
+    flight.sitl.seed = opts.seed;
+    flight.sitl.tlog = Some(tlog.clone());
     let interrupted = async {
         let _ = tokio::signal::ctrl_c().await;
     };
-    let sitl_report = sitl.run(interrupted).await?;
-    let _ = stop_tx.send(());
-    let daemon_report = daemon.await.map_err(|e| DemoError::Join(e.to_string()))??;
+    let flown = fly(flight, interrupted).await?;
+    let (sitl_report, daemon_report) = (flown.sitl, flown.daemon);
     let mut report = combine(&opts, &sitl_report, daemon_report);
     report.files = write_outputs(&opts.out, &opts.encounter, &sitl_report, &report)?;
     let p = opts.out.join("report.json");
