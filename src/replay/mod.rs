@@ -6,8 +6,9 @@
 //!   client, prediction, MPC, guidance) over the log and reports what the
 //!   daemon would have done: each conflict, each engagement, every setpoint
 //!   and command it would have sent; beside it, what actually happened: the
-//!   own track and, for each traffic track in the log, the true minimum
-//!   separation from the reports themselves ([`tracks`]). Only the source
+//!   own track and, for each traffic track in the log, the closest approach
+//!   from the reports themselves, with both aircraft placed at the same
+//!   instant ([`tracks`], [`cpa`]). Only the source
 //!   and the sink differ from the daemon: messages come from the file, what
 //!   the pipeline sends is recorded, and each control step is solved to
 //!   completion before the next message is fed, so a replay is
@@ -48,6 +49,7 @@
 //! - The daemon's wall-clock keep-alive setpoints are not reproduced.
 //! - The whole file is read into memory ([`crate::tlog::TlogReader::open`]).
 
+pub mod cpa;
 mod output;
 pub mod play;
 mod report;

@@ -232,11 +232,17 @@ fn separation_figure(report: &ReplayReport) -> Figure {
         "horizontal distance [m]",
     );
     for (i, t) in report.tracks.iter().enumerate() {
-        let pts: Vec<(f64, f64)> = t
+        let mut pts: Vec<(f64, f64)> = t
             .samples
             .iter()
             .filter_map(|s| s.separation_m.map(|d| (s.time_s, d)))
             .collect();
+        // The closest approach mostly falls between reports: drawn in, so
+        // the curve reaches the minimum its label gives.
+        if let (Some(d), Some(at)) = (t.min_separation_m, t.time_of_min_s) {
+            let i = pts.partition_point(|p| p.0 < at);
+            pts.insert(i, (at, d));
+        }
         let colour = if i == 0 {
             Colour::Blue
         } else {

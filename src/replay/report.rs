@@ -278,7 +278,8 @@ pub struct ReplayReport {
     pub rho_m: f64,
     /// `rho` plus the conflict margin, m.
     pub conflict_threshold_m: f64,
-    /// Traffic tracks, closest first, with their true minimum separation.
+    /// Traffic tracks, closest first, with their closest approach (both
+    /// aircraft placed at the same instant: see [`super::cpa`]).
     pub tracks: Vec<TrackReport>,
     /// Traffic reports without a usable position.
     pub refused_reports: u64,
@@ -421,6 +422,15 @@ pub(super) fn notes(r: &ReplayReport, ignored_positions: u64, config: &Config) -
             "skipped: {} frame(s) with a bad checksum, {} of unknown message ids, {} undecodable, {} garbage byte(s), a final record cut short by {} byte(s)",
             f.bad_crc, f.unknown_id, f.undecodable, f.skipped_bytes, f.truncated_tail
         ));
+    }
+    for t in &r.tracks {
+        if let Some(s) = t.extrapolated_at_min_s.filter(|&s| s > 0.0) {
+            notes.push(format!(
+                "the closest approach of {} rests on a position extrapolated {s:.1} s past its last report with the velocity reported (an own fix or a traffic report; none followed within {:.0} s)",
+                t.label(),
+                super::cpa::MAX_INTERPOLATION_GAP_S
+            ));
+        }
     }
     if r.refused_reports > 0 {
         notes.push(format!(

@@ -16,10 +16,19 @@
 //!   fly. A system that sends UTM reports naming an ICAO address is that
 //!   aircraft: its reports join the ICAO track, so one aircraft heard three
 //!   ways is one track.
-//! - Separation: at each report's time, the own position linearly
-//!   interpolated between the own fixes around it (at most
-//!   [`MAX_INTERPOLATION_GAP_S`] apart; else the nearest fix within
-//!   [`MAX_NEAREST_S`]), horizontal distance in the local NED plane.
+//! - Closest approach of each track ([`TrackReport::min_separation_m`]):
+//!   both aircraft placed at the same instant, interpolated between their
+//!   reports or extrapolated with a report's velocity for at most
+//!   [`MAX_EXTRAPOLATION_S`], the least horizontal distance found exactly
+//!   between reports, not at report instants only ([`super::cpa`]). Each
+//!   report's own row ([`TrafficSample`]) has the own aircraft placed the
+//!   same way at the report's time.
+//! - Clock epochs: when the log's clock steps back by more than
+//!   [`CLOCK_STEP_BACK_S`] (a ground station's clock set, logs joined), what
+//!   follows is a new epoch: positions of different epochs are never
+//!   interpolated between or compared, so a reset cannot pair a report with
+//!   an own position from another stretch of the log. Smaller steps back
+//!   are taken as the jitter of reception times and sorted out.
 //!
 //! Units: seconds of log time (tlog timestamps from the first record),
 //! local NED metres around the origin given to [`Collector::finish`],
@@ -27,9 +36,11 @@
 //! altitudes.
 //!
 //! Limitations: times are reception times at the recorder, not measurement
-//! times (the reports carry none the own position could be matched to); a
-//! log whose timestamps jump makes separations around the jump wrong (the
-//! jump is counted by the caller). Vertical differences mix datums (ADS-B
+//! times (the reports carry none the own position could be matched to):
+//! they jitter by a few tenths of a second, which at the speeds of traffic
+//! is metres; a clock that steps back by less than [`CLOCK_STEP_BACK_S`]
+//! muddles the positions around the step (the steps are counted by the
+//! caller). Vertical differences mix datums (ADS-B
 //! pressure altitude, UTM ellipsoid height, MSL) and are given for
 //! information only; the separation is horizontal, as in the daemon's model.
 
@@ -37,17 +48,20 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use serde::Serialize;
 
+use super::cpa::{self, Track, closest_approach};
 use crate::geo::{Geodetic, LocalFrame};
 use crate::link::dialect::{AdsbFlags, UtmDataAvailFlags};
 use crate::link::{MavHeader, MavMessage};
+use crate::model::{Point, Vector};
 use crate::world::is_aircraft;
 use crate::world::plausibility::{latitude, longitude};
 use crate::world::traffic::icao_from_uas_id;
 
-/// Own fixes further apart than this are not interpolated between, s.
-pub const MAX_INTERPOLATION_GAP_S: f64 = 5.0;
-/// Without fixes around a report, the nearest one is used if this close, s.
-pub const MAX_NEAREST_S: f64 = 1.0;
+pub use super::cpa::{MAX_EXTRAPOLATION_S, MAX_INTERPOLATION_GAP_S};
+
+/// A step back of the log's clock by more than this starts a new clock
+/// epoch, s (see the [module documentation](self)).
+pub const CLOCK_STEP_BACK_S: f64 = 1.0;
 
 /// Where a traffic report came from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -91,6 +105,12 @@ pub struct OwnSample {
     pub y_m: f64,
     /// Ground speed, m/s.
     pub speed_mps: f64,
+    /// Reported velocity north, m/s.
+    pub vn_mps: f64,
+    /// Reported velocity east, m/s.
+    pub ve_mps: f64,
+    /// Clock epoch: how many times the log's clock had stepped back.
+    pub epoch: u32,
 }
 
 /// One traffic report with the own aircraft at its time.
@@ -150,13 +170,21 @@ pub struct TrackReport {
     pub first_s: f64,
     /// Last report, log s.
     pub last_s: f64,
-    /// Smallest horizontal distance to the own aircraft over its reports, m
-    /// (`None` when no report has an own position at its time).
+    /// Closest approach: the smallest horizontal distance to the own
+    /// aircraft with both placed at the same instant, between reports too, m
+    /// (`None` when there is no instant at which both can be placed).
     pub min_separation_m: Option<f64>,
     /// When, log s.
     pub time_of_min_s: Option<f64>,
     /// Its altitude minus ours then, m (mixed datums: for information).
     pub vertical_at_min_m: Option<f64>,
+    /// How far past its last report either aircraft was extrapolated at
+    /// the closest approach, s (0 when both were between reports).
+    pub extrapolated_at_min_s: Option<f64>,
+    /// The smallest separation at the instants of its reports only, m (as
+    /// in the per-report rows of `tracks.csv`; at or above
+    /// `min_separation_m`).
+    pub min_separation_at_reports_m: Option<f64>,
     /// Every report, in time order (CSV and plots, not JSON).
     #[serde(skip)]
     pub samples: Vec<TrafficSample>,
@@ -184,7 +212,10 @@ enum Key {
 #[derive(Debug, Clone)]
 struct RawReport {
     key: Key,
+    epoch: u32,
     time_s: f64,
+    /// Ground velocity (north, east), m/s, when reported.
+    velocity: Option<Vector>,
     source: ReportSource,
     lat_deg: f64,
     lon_deg: f64,
@@ -204,6 +235,8 @@ pub struct Collector {
     not_aircraft: BTreeSet<u8>,
     aliases: BTreeMap<u8, u32>,
     refused: u64,
+    epoch: u32,
+    last_time_s: Option<f64>,
 }
 
 /// What the [`Collector`] found.
@@ -243,6 +276,8 @@ impl Collector {
             not_aircraft: BTreeSet::new(),
             aliases: BTreeMap::new(),
             refused: 0,
+            epoch: 0,
+            last_time_s: None,
         }
     }
 
@@ -253,6 +288,14 @@ impl Collector {
 
     /// Takes one message recorded at log time `time_s`.
     pub fn observe(&mut self, time_s: f64, header: &MavHeader, message: &MavMessage) {
+        if self
+            .last_time_s
+            .is_some_and(|last| time_s < last - CLOCK_STEP_BACK_S)
+        {
+            self.epoch += 1;
+        }
+        self.last_time_s = Some(time_s);
+        let epoch = self.epoch;
         if (header.system_id, header.component_id) == self.identity {
             return;
         }
@@ -271,9 +314,13 @@ impl Collector {
                         lat_deg,
                         lon_deg,
                         alt_m: f64::from(d.alt) / 1000.0,
-                        x_m: f64::NAN,
-                        y_m: f64::NAN,
+                        // Placed in the local plane by `finish`.
+                        x_m: 0.0,
+                        y_m: 0.0,
                         speed_mps: f64::from(d.vx).hypot(f64::from(d.vy)) / 100.0,
+                        vn_mps: f64::from(d.vx) / 100.0,
+                        ve_mps: f64::from(d.vy) / 100.0,
+                        epoch,
                     });
                 }
             }
@@ -282,7 +329,9 @@ impl Collector {
                 match position(d.lat, d.lon) {
                     Some((lat_deg, lon_deg)) => self.reports.push(RawReport {
                         key: Key::System(system),
+                        epoch,
                         time_s,
+                        velocity: Some(Vector::new(f64::from(d.vx), f64::from(d.vy)) / 100.0),
                         source: ReportSource::Mavlink,
                         lat_deg,
                         lon_deg,
@@ -315,9 +364,20 @@ impl Collector {
                     .then(|| d.callsign.to_str().ok().map(|s| s.trim().to_owned()))
                     .flatten()
                     .filter(|s| !s.is_empty());
+                let velocity = d
+                    .flags
+                    .contains(
+                        AdsbFlags::ADSB_FLAGS_VALID_VELOCITY | AdsbFlags::ADSB_FLAGS_VALID_HEADING,
+                    )
+                    .then(|| {
+                        let course = (f64::from(d.heading) / 100.0).to_radians();
+                        Vector::new(course.cos(), course.sin()) * f64::from(d.hor_velocity) / 100.0
+                    });
                 self.reports.push(RawReport {
                     key: Key::Icao(icao),
+                    epoch,
                     time_s: time_s - f64::from(d.tslc),
+                    velocity,
                     source: ReportSource::Adsb,
                     lat_deg,
                     lon_deg,
@@ -358,9 +418,14 @@ impl Collector {
                         return;
                     }
                 };
+                let velocity = flags
+                    .contains(UtmDataAvailFlags::UTM_DATA_AVAIL_FLAGS_HORIZONTAL_VELO_AVAILABLE)
+                    .then(|| Vector::new(f64::from(d.vx), f64::from(d.vy)) / 100.0);
                 self.reports.push(RawReport {
                     key,
+                    epoch,
                     time_s,
+                    velocity,
                     source: ReportSource::Utm,
                     lat_deg,
                     lon_deg,
@@ -396,7 +461,8 @@ impl Collector {
             };
         };
         let local = |lat: f64, lon: f64| frame.to_local(lat, lon).ok().map(|p| (p.x, p.y));
-        self.own.sort_by(|a, b| a.time_s.total_cmp(&b.time_s));
+        self.own
+            .sort_by(|a, b| a.epoch.cmp(&b.epoch).then(a.time_s.total_cmp(&b.time_s)));
         self.own.retain_mut(|o| match local(o.lat_deg, o.lon_deg) {
             Some((x, y)) => {
                 o.x_m = x;
@@ -405,8 +471,19 @@ impl Collector {
             }
             None => false,
         });
+        let own_track = Track::new(self.own.iter().map(|o| cpa::Report {
+            epoch: o.epoch,
+            time_s: o.time_s,
+            position: Point::new(o.x_m, o.y_m),
+            velocity: Some(Vector::new(o.vn_mps, o.ve_mps)),
+            alt_m: Some(o.alt_m),
+        }));
+        // In time order within each epoch, so are the samples of each track.
+        self.reports
+            .sort_by(|a, b| a.epoch.cmp(&b.epoch).then(a.time_s.total_cmp(&b.time_s)));
         let mut ignored_positions = 0;
         let mut by_key: BTreeMap<Key, TrackReport> = BTreeMap::new();
+        let mut placed: BTreeMap<Key, Vec<cpa::Report>> = BTreeMap::new();
         for r in std::mem::take(&mut self.reports) {
             let key = match r.key {
                 Key::System(s) => match self.aliases.get(&s) {
@@ -427,9 +504,16 @@ impl Collector {
                 self.refused += 1;
                 continue;
             };
-            let own = own_at(&self.own, r.time_s);
-            let separation_m = own.map(|o| (o.x_m - x_m).hypot(o.y_m - y_m));
-            let vertical_m = own.zip(r.alt_m).map(|(o, a)| a - o.alt_m);
+            let own = own_track.at(r.epoch, r.time_s);
+            let separation_m = own.map(|o| (o.position.x - x_m).hypot(o.position.y - y_m));
+            let vertical_m = own.and_then(|o| Some(r.alt_m? - o.alt_m?));
+            placed.entry(key).or_default().push(cpa::Report {
+                epoch: r.epoch,
+                time_s: r.time_s,
+                position: Point::new(x_m, y_m),
+                velocity: r.velocity,
+                alt_m: r.alt_m,
+            });
             let track = by_key
                 .entry(key)
                 .or_insert_with(|| new_track(key, r.time_s));
@@ -445,10 +529,8 @@ impl Collector {
             track.first_s = track.first_s.min(r.time_s);
             track.last_s = track.last_s.max(r.time_s);
             if let Some(d) = separation_m {
-                if track.min_separation_m.is_none_or(|m| d < m) {
-                    track.min_separation_m = Some(d);
-                    track.time_of_min_s = Some(r.time_s);
-                    track.vertical_at_min_m = vertical_m;
+                if track.min_separation_at_reports_m.is_none_or(|m| d < m) {
+                    track.min_separation_at_reports_m = Some(d);
                 }
             }
             track.samples.push(TrafficSample {
@@ -459,10 +541,21 @@ impl Collector {
                 alt_m: r.alt_m,
                 x_m,
                 y_m,
-                own: own.map(|o| (o.x_m, o.y_m)),
+                own: own.map(|o| (o.position.x, o.position.y)),
                 separation_m,
                 vertical_m,
             });
+        }
+        for (key, reports) in placed {
+            let Some(track) = by_key.get_mut(&key) else {
+                continue;
+            };
+            if let Some(a) = closest_approach(&own_track, &Track::new(reports)) {
+                track.min_separation_m = Some(a.distance_m);
+                track.time_of_min_s = Some(a.time_s);
+                track.vertical_at_min_m = a.b.alt_m.zip(a.a.alt_m).map(|(b, o)| b - o);
+                track.extrapolated_at_min_s = Some(a.a.extrapolated_s.max(a.b.extrapolated_s));
+            }
         }
         for (&system, &icao) in &self.aliases {
             if let Some(t) = by_key.get_mut(&Key::Icao(icao)) {
@@ -470,9 +563,6 @@ impl Collector {
             }
         }
         let mut tracks: Vec<TrackReport> = by_key.into_values().collect();
-        for t in &mut tracks {
-            t.samples.sort_by(|a, b| a.time_s.total_cmp(&b.time_s));
-        }
         tracks.sort_by(|a, b| {
             let d = |t: &TrackReport| t.min_separation_m.unwrap_or(f64::INFINITY);
             d(a).total_cmp(&d(b)).then(a.first_s.total_cmp(&b.first_s))
@@ -510,38 +600,9 @@ fn new_track(key: Key, time_s: f64) -> TrackReport {
         min_separation_m: None,
         time_of_min_s: None,
         vertical_at_min_m: None,
+        extrapolated_at_min_s: None,
+        min_separation_at_reports_m: None,
         samples: Vec::new(),
-    }
-}
-
-/// The own aircraft at log time `t`: interpolated between the fixes around
-/// it, or the nearest fix when close enough. `own` is sorted by time.
-pub fn own_at(own: &[OwnSample], t: f64) -> Option<OwnSample> {
-    let i = own.partition_point(|o| o.time_s < t);
-    let next = own.get(i);
-    let prev = i.checked_sub(1).and_then(|j| own.get(j));
-    match (prev, next) {
-        (_, Some(n)) if n.time_s == t => Some(*n),
-        (Some(p), Some(n)) if n.time_s - p.time_s <= MAX_INTERPOLATION_GAP_S => {
-            let w = (t - p.time_s) / (n.time_s - p.time_s);
-            let lerp = |a: f64, b: f64| a + w * (b - a);
-            Some(OwnSample {
-                time_s: t,
-                vehicle_time_ms: p.vehicle_time_ms,
-                lat_deg: lerp(p.lat_deg, n.lat_deg),
-                lon_deg: lerp(p.lon_deg, n.lon_deg),
-                alt_m: lerp(p.alt_m, n.alt_m),
-                x_m: lerp(p.x_m, n.x_m),
-                y_m: lerp(p.y_m, n.y_m),
-                speed_mps: lerp(p.speed_mps, n.speed_mps),
-            })
-        }
-        (p, n) => [p, n]
-            .into_iter()
-            .flatten()
-            .filter(|o| (o.time_s - t).abs() <= MAX_NEAREST_S)
-            .min_by(|a, b| (a.time_s - t).abs().total_cmp(&(b.time_s - t).abs()))
-            .copied(),
     }
 }
 
@@ -549,29 +610,140 @@ pub fn own_at(own: &[OwnSample], t: f64) -> Option<OwnSample> {
 mod tests {
     use super::*;
 
-    fn sample(t: f64, x: f64) -> OwnSample {
-        OwnSample {
-            time_s: t,
-            vehicle_time_ms: (t * 1000.0) as u64,
-            lat_deg: 0.0,
-            lon_deg: 0.0,
-            alt_m: 10.0,
-            x_m: x,
-            y_m: 0.0,
-            speed_mps: 1.0,
+    use crate::link::dialect::{ADSB_VEHICLE_DATA, GLOBAL_POSITION_INT_DATA};
+
+    const ORIGIN: Geodetic = Geodetic::new(52.0, 5.0, 10.0);
+
+    fn frame() -> LocalFrame {
+        LocalFrame::new(ORIGIN).unwrap()
+    }
+
+    fn deg_e7(north: f64, east: f64) -> (i32, i32) {
+        let g = frame().from_local(Point::new(north, east)).unwrap();
+        (
+            (g.lat_deg * 1e7).round() as i32,
+            (g.lon_deg * 1e7).round() as i32,
+        )
+    }
+
+    fn header(system_id: u32, component_id: u8) -> MavHeader {
+        MavHeader {
+            system_id,
+            component_id,
+            sequence: 0,
         }
     }
 
+    /// An own fix at (north, east) moving at (vn, ve) m/s.
+    fn own_fix(c: &mut Collector, t: f64, north: f64, east: f64, vn: f64, ve: f64) {
+        let (lat, lon) = deg_e7(north, east);
+        let m = MavMessage::GLOBAL_POSITION_INT(GLOBAL_POSITION_INT_DATA {
+            lat,
+            lon,
+            alt: 10_000,
+            vx: (vn * 100.0) as i16,
+            vy: (ve * 100.0) as i16,
+            ..Default::default()
+        });
+        c.observe(t, &header(1, 1), &m);
+    }
+
+    /// An ADS-B report without velocity (so it holds at its instant only).
+    fn adsb(c: &mut Collector, t: f64, north: f64, east: f64) {
+        let (lat, lon) = deg_e7(north, east);
+        let m = MavMessage::ADSB_VEHICLE(ADSB_VEHICLE_DATA {
+            ICAO_address: 0xABCDEF,
+            lat,
+            lon,
+            flags: AdsbFlags::ADSB_FLAGS_VALID_COORDS,
+            ..Default::default()
+        });
+        c.observe(t, &header(1, 156), &m);
+    }
+
+    fn collector() -> Collector {
+        Collector::new(1, 1, (1, 191))
+    }
+
     #[test]
-    fn own_position_is_interpolated_and_not_guessed_across_gaps() {
-        let own = [sample(0.0, 0.0), sample(1.0, 10.0), sample(10.0, 100.0)];
-        assert_eq!(own_at(&own, 0.5).map(|o| o.x_m), Some(5.0));
-        assert_eq!(own_at(&own, 1.0).map(|o| o.x_m), Some(10.0));
-        // 9 s between fixes: only the nearest within 1 s.
-        assert_eq!(own_at(&own, 1.8).map(|o| o.x_m), Some(10.0));
-        assert_eq!(own_at(&own, 5.0), None);
-        assert_eq!(own_at(&own, -0.5).map(|o| o.x_m), Some(0.0));
-        assert_eq!(own_at(&own, 12.0), None);
-        assert_eq!(own_at(&[], 1.0), None);
+    fn the_own_aircraft_is_placed_at_each_report_and_extrapolated_not_held() {
+        let mut c = collector();
+        // North at 10 m/s, fixes every second until 10 s; records in the
+        // order of their times, as in a log.
+        for k in 0..=10 {
+            let t = f64::from(k);
+            own_fix(&mut c, t, 10.0 * t, 0.0, 10.0, 0.0);
+            if k == 4 {
+                adsb(&mut c, 4.5, 45.0, 30.0);
+            }
+        }
+        adsb(&mut c, 11.5, 115.0, 40.0);
+        // Beyond the extrapolation of the own fixes, and too long after the
+        // last report to be interpolated from it.
+        adsb(&mut c, 11.5 + MAX_INTERPOLATION_GAP_S + 0.5, 140.0, 10.0);
+        let got = c.finish(Some(frame()));
+        let track = &got.tracks[0];
+        let rows: Vec<Option<f64>> = track.samples.iter().map(|s| s.separation_m).collect();
+        assert!((rows[0].unwrap() - 30.0).abs() < 0.05, "{rows:?}");
+        // 1.5 s after the last fix: extrapolated to 115 m north, not held at 100.
+        assert!((rows[1].unwrap() - 40.0).abs() < 0.05, "{rows:?}");
+        assert_eq!(rows[2], None, "beyond the extrapolation limit");
+        let min = track.min_separation_m.unwrap();
+        assert!((min - 30.0).abs() < 0.05);
+        assert!((track.time_of_min_s.unwrap() - 4.5).abs() < 1e-9);
+        assert_eq!(track.extrapolated_at_min_s, Some(0.0));
+        assert_eq!(track.min_separation_at_reports_m, rows[0]);
+        assert!(track.min_separation_m <= track.min_separation_at_reports_m);
+    }
+
+    #[test]
+    fn a_clock_stepping_back_does_not_pair_positions_across_the_step() {
+        let mut c = collector();
+        // Epoch 0: the own aircraft hovers at the origin from 100 to 110 s.
+        for k in 100..=110 {
+            own_fix(&mut c, f64::from(k), 0.0, 0.0, 0.0, 0.0);
+            if k == 104 {
+                adsb(&mut c, 104.5, 0.0, 60.0);
+            }
+        }
+        // The clock steps back to 95 s: the own aircraft now hovers 1 km
+        // north, over the same log times.
+        for k in 95..=105 {
+            own_fix(&mut c, f64::from(k), 1000.0, 0.0, 0.0, 0.0);
+            if k == 100 {
+                adsb(&mut c, 100.5, 1000.0, 40.0);
+            }
+        }
+        let got = c.finish(Some(frame()));
+        assert_eq!(got.own.len(), 22);
+        assert!(
+            got.own
+                .windows(2)
+                .all(|w| (w[0].epoch, w[0].time_s) <= (w[1].epoch, w[1].time_s))
+        );
+        assert_eq!(got.own.last().map(|o| o.epoch), Some(1));
+        let track = &got.tracks[0];
+        let rows: Vec<(f64, f64)> = track
+            .samples
+            .iter()
+            .map(|s| (s.time_s, s.separation_m.unwrap()))
+            .collect();
+        assert_eq!(rows.len(), 2);
+        // Each report against the own position of its own epoch.
+        assert!(
+            (rows[0].0 - 104.5).abs() < 1e-9 && (rows[0].1 - 60.0).abs() < 0.05,
+            "{rows:?}"
+        );
+        assert!(
+            (rows[1].0 - 100.5).abs() < 1e-9 && (rows[1].1 - 40.0).abs() < 0.05,
+            "{rows:?}"
+        );
+        assert!((track.min_separation_m.unwrap() - 40.0).abs() < 0.05);
+        assert_eq!(track.time_of_min_s, Some(100.5));
+        // A small step back is jitter: same epoch.
+        let mut c = collector();
+        own_fix(&mut c, 10.0, 0.0, 0.0, 0.0, 0.0);
+        own_fix(&mut c, 9.5, 0.0, 0.0, 0.0, 0.0);
+        assert!(c.finish(Some(frame())).own.iter().all(|o| o.epoch == 0));
     }
 }
