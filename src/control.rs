@@ -117,6 +117,13 @@ impl Controller {
         &self.mpc
     }
 
+    /// Measure the MPC's time budget on `clock` ([`crate::mpc::FrozenClock`]
+    /// in an in-process flight, so that its result does not depend on how
+    /// loaded the machine is).
+    pub fn set_solve_clock(&mut self, clock: std::sync::Arc<dyn crate::mpc::SolveClock>) {
+        self.mpc.set_clock(clock);
+    }
+
     /// Mutable MPC (tests inject budgets and failures through its settings).
     pub fn mpc_mut(&mut self) -> &mut Mpc {
         &mut self.mpc

@@ -149,6 +149,8 @@ pub struct RunOptions {
     pub stateless: bool,
     /// Told of every completed control step.
     pub observer: Option<std::sync::Arc<dyn StepObserver>>,
+    /// What the MPC's time budget is measured on (`None`: the wall clock).
+    pub solve_clock: Option<std::sync::Arc<dyn crate::mpc::SolveClock>>,
 }
 
 impl std::fmt::Debug for RunOptions {
@@ -157,6 +159,7 @@ impl std::fmt::Debug for RunOptions {
             .field("solver_fault", &self.solver_fault)
             .field("stateless", &self.stateless)
             .field("observer", &self.observer.is_some())
+            .field("solve_clock", &self.solve_clock)
             .finish()
     }
 }
@@ -299,7 +302,10 @@ pub async fn run_on_link_with(
     shutdown: impl Future<Output = ()>,
 ) -> Result<DaemonReport, DaemonError> {
     config.validate()?;
-    let controller = pipeline::controller_for(&config)?;
+    let mut controller = pipeline::controller_for(&config)?;
+    if let Some(clock) = &options.solve_clock {
+        controller.set_solve_clock(clock.clone());
+    }
     let failsafe_after = Duration::from_secs_f64(config.guidance.failsafe_after_s);
     let state_dir = if options.stateless {
         None
@@ -396,12 +402,15 @@ pub async fn run_on_link_with(
         }
         shell.record_control();
     }
+    let held = shell.pipeline.holds_control();
     shell.shutdown().await;
     shell.record_control();
     if let Err(e) = shell.link.save_signing_timestamp() {
         warn!("link: the signing timestamp could not be saved: {e}");
     }
-    Ok(shell.report())
+    let mut report = shell.report();
+    report.held_control_at_shutdown = held;
+    Ok(report)
 }
 
 /// A step being solved on a blocking thread.
@@ -644,7 +653,12 @@ impl Shell {
         let mut controller = match self.controller.take() {
             Some(c) => c,
             None => match pipeline::controller_for(&self.config) {
-                Ok(c) => c,
+                Ok(mut c) => {
+                    if let Some(clock) = &self.options.solve_clock {
+                        c.set_solve_clock(clock.clone());
+                    }
+                    c
+                }
                 Err(e) => {
                     error!("control: cannot rebuild the controller: {e}");
                     return;

@@ -118,6 +118,9 @@ pub struct Row {
     /// The autopilot's mode at the end of the run.
     #[serde(default)]
     pub final_mode: String,
+    /// Solves longer than the time budget (run to the end in-process).
+    #[serde(default)]
+    pub over_budget: usize,
 }
 
 impl Row {
@@ -181,6 +184,9 @@ pub struct VariantMetrics {
     /// Encounters that ended with the autopilot still in GUIDED / OFFBOARD.
     #[serde(default)]
     pub ended_guided: usize,
+    /// Solves longer than the time budget.
+    #[serde(default)]
+    pub over_budget: usize,
 }
 
 /// A whole evaluation (or one shard of it).
@@ -358,6 +364,7 @@ fn row_of(
         failsafes: r.failsafes,
         stand_downs: r.stand_downs,
         final_mode: r.final_mode.clone(),
+        over_budget: r.over_budget,
     }
 }
 
@@ -522,6 +529,7 @@ pub fn summarize(mut rows: Vec<Row>, elapsed_s: f64) -> Evaluation {
                         .iter()
                         .filter(|r| r.final_mode == "GUIDED" || r.final_mode == "OFFBOARD")
                         .count(),
+                    over_budget: rs.iter().map(|r| r.over_budget).sum(),
                 },
             )
         })
@@ -659,7 +667,7 @@ impl Evaluation {
         let opt = |x: Option<f64>, f: &dyn Fn(f64) -> String| x.map_or("-".to_owned(), f);
         for (v, m) in &self.variants {
             s.push_str(&format!(
-                "| {v} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.2} / {:.2} / {:.2} | {} | {} | {:.1} | {:.2} | {} | {} | {} | {} |\n",
+                "| {v} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.2} / {:.2} / {:.2} | {} | {} | {:.1} | {:.2} | {} | {} | {} | {} | {} |\n",
                 m.los,
                 pct(m.los_rate),
                 pct(m.nmac_rate),
@@ -680,7 +688,8 @@ impl Evaluation {
                 m.hand_backs,
                 m.failsafes,
                 m.stand_downs,
-                m.ended_guided
+                m.ended_guided,
+                m.over_budget
             ));
         }
         s

@@ -160,6 +160,9 @@ pub struct RunResult {
     pub path_length_m: f64,
     /// Solve-time percentiles, ms.
     pub solve_ms: Percentiles,
+    /// Solves that took longer than the time budget (an in-process flight
+    /// measures the budget on a frozen clock, so they ran to the end).
+    pub over_budget: usize,
     /// Steps whose plan came from the fallback chain.
     pub fallbacks: usize,
     /// Steps whose plan was the least-violating (slack) plan.
@@ -579,6 +582,7 @@ impl Simulation {
             time_to_target_s: self.reached_at,
             path_length_m: self.path_length,
             solve_ms: Percentiles::of(&self.solve_ms),
+            over_budget: 0,
             fallbacks: self.fallbacks,
             slack_steps: self.slack_steps,
             scp_iterations: self.scp_iterations,

@@ -133,6 +133,10 @@ pub struct DaemonReport {
     /// The longest silence of the setpoint stream while it was owed to the
     /// autopilot, wall s (the failsafe comes at `guidance.failsafe_after_s`).
     pub longest_setpoint_gap_s: f64,
+    /// It held control when told to stop, and handed the aircraft to
+    /// `guidance.on_failure` on the way out (counted in the failsafes).
+    #[serde(default)]
+    pub held_control_at_shutdown: bool,
     /// Solves cut short, by why (whatever plan the fallback chain then gave).
     pub interrupted: InterruptionCounts,
 }

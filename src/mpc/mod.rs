@@ -44,6 +44,7 @@ use crate::model::{self, Input, Limits, Point, State, Vector};
 use crate::tree::ScenarioSet;
 use qp::{Layout, Qp};
 use serde::{Deserialize, Serialize};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// Settings of the controller (the paper's weights and horizon plus the SCP's
@@ -422,6 +423,45 @@ pub struct Mpc {
     alternative_turn: usize,
     /// The plan being explored from another start, if any.
     explorer: Option<Explorer>,
+    /// What the budget is measured on.
+    clock: Arc<dyn SolveClock>,
+}
+
+/// The clock a solve's time budget is measured on. The budget is a
+/// property of the computer the daemon flies on; what `wall_ms` reports is
+/// always the wall time the solve took.
+pub trait SolveClock: Send + Sync + std::fmt::Debug {
+    /// Now, on this clock.
+    fn now(&self) -> Instant;
+}
+
+/// The wall clock: the daemon's.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct WallClock;
+
+impl SolveClock for WallClock {
+    fn now(&self) -> Instant {
+        Instant::now()
+    }
+}
+
+/// A clock that never moves: the budget never runs out, so a solve is a
+/// function of its problem alone. In-process flights use it so that a
+/// loaded machine cannot change their result; they count the solves that
+/// took longer than the budget instead.
+#[derive(Debug, Clone, Copy)]
+pub struct FrozenClock(Instant);
+
+impl Default for FrozenClock {
+    fn default() -> Self {
+        Self(Instant::now())
+    }
+}
+
+impl SolveClock for FrozenClock {
+    fn now(&self) -> Instant {
+        self.0
+    }
 }
 
 impl Mpc {
@@ -438,7 +478,13 @@ impl Mpc {
             qps: 0,
             alternative_turn: 0,
             explorer: None,
+            clock: Arc::new(WallClock),
         }
+    }
+
+    /// Measure the budget on `clock` from now on.
+    pub fn set_clock(&mut self, clock: Arc<dyn SolveClock>) {
+        self.clock = clock;
     }
 
     /// The settings.
@@ -474,7 +520,8 @@ impl Mpc {
     /// the limits, whatever happens inside.
     pub fn solve(&mut self, problem: &Problem<'_>) -> (Plan, SolveReport) {
         let started = Instant::now();
-        let deadline = started + self.settings.budget;
+        let budget_start = self.clock.now();
+        let deadline = budget_start + self.settings.budget;
         self.qps = 0;
         let n = self.settings.horizon.max(1);
         let dt = self.settings.dt;
@@ -570,10 +617,10 @@ impl Mpc {
                     ));
                 }
             }
-            let per_start = started.elapsed();
+            let per_start = self.clock.now().saturating_duration_since(budget_start);
             let mut tried: Vec<Plan> = Vec::new();
             for (alt, age) in starts {
-                let remaining = deadline.saturating_duration_since(Instant::now());
+                let remaining = deadline.saturating_duration_since(self.clock.now());
                 if remaining <= per_start {
                     break;
                 }
@@ -825,7 +872,7 @@ impl Mpc {
             {
                 break;
             }
-            let now = Instant::now();
+            let now = self.clock.now();
             if now >= deadline {
                 out.interrupted = Some(Interruption::Budget);
                 break;
@@ -839,7 +886,7 @@ impl Mpc {
                 let rows = self.assemble(problem, &reference, &layout, trust, mu);
                 out.rows = rows;
                 let remaining = deadline
-                    .saturating_duration_since(Instant::now())
+                    .saturating_duration_since(self.clock.now())
                     .as_secs_f64();
                 self.qps += 1;
                 if let Some(f) = s.fault
@@ -883,8 +930,8 @@ impl Mpc {
             if !result.usable() {
                 failures += 1;
                 tracing::debug!(status = ?result.status, "QP not solved");
-                if failures >= 2 || Instant::now() >= deadline {
-                    out.interrupted = Some(if Instant::now() >= deadline {
+                if failures >= 2 || self.clock.now() >= deadline {
+                    out.interrupted = Some(if self.clock.now() >= deadline {
                         Interruption::Budget
                     } else {
                         Interruption::SolverFailure

@@ -128,6 +128,8 @@ pub struct Flight {
     pub steps: Vec<StepLog>,
     /// The daemon's control period, ms.
     pub control_period_ms: u64,
+    /// The MPC's time budget, ms (on the wall clock in a real daemon).
+    pub solve_budget_ms: u64,
     /// The plans and scenarios at [`FlightOptions::snapshot_times`].
     pub snapshots: Vec<crate::sim::Snapshot>,
 }
@@ -258,7 +260,14 @@ pub async fn fly(
     } = options;
     let config = daemon_config(&config, &sitl.encounter, sitl.autopilot)?;
     let control_period_ms = (config.controller.sample_time_s * 1000.0).round() as u64;
+    let solve_budget_ms = config.controller.solve_budget_ms;
     run.stateless = true;
+    if transport == Transport::InProcess {
+        // A paused clock makes the flight deterministic; a wall-clock
+        // budget would not be (a loaded machine would cut solves short).
+        run.solve_clock
+            .get_or_insert_with(|| Arc::new(crate::mpc::FrozenClock::default()));
+    }
     let recorder = Arc::new(Recorder {
         wanted: snapshot_times
             .iter()
@@ -312,6 +321,7 @@ pub async fn fly(
         daemon: daemon_report,
         steps,
         control_period_ms,
+        solve_budget_ms,
         snapshots: snapshots(&predictor_config, kept),
     })
 }
@@ -393,6 +403,10 @@ impl Flight {
             time_to_target_s: s.time_to_complete_s,
             path_length_m: path,
             solve_ms: Percentiles::of(&solves.iter().map(|r| r.wall_ms).collect::<Vec<_>>()),
+            over_budget: solves
+                .iter()
+                .filter(|r| r.wall_ms > self.solve_budget_ms as f64)
+                .count(),
             fallbacks: count(crate::mpc::SolveStatus::Fallback),
             slack_steps: count(crate::mpc::SolveStatus::Slack),
             scp_iterations: solves.iter().map(|r| r.scp_iterations).sum(),
@@ -405,7 +419,11 @@ impl Flight {
             avoiding_steps: guided_steps,
             engagements: s.engagements.clone(),
             guided_s: s.guided_s,
-            failsafes: g.failsafes,
+            // The hand-over at the daemon's shutdown, after the simulator
+            // stopped, is the end of the run, not a failsafe it flew.
+            failsafes: g
+                .failsafes
+                .saturating_sub(u64::from(self.daemon.held_control_at_shutdown)),
             stand_downs: g.stand_downs,
             hand_backs: g.hand_backs,
             final_mode: s.final_mode_name.clone(),
