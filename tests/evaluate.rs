@@ -83,8 +83,13 @@ fn metrics_say_what_the_runs_did() {
     assert_eq!(tree.los, 0, "tree lost separation");
     assert!(tree.alert_rate > 0.9);
     assert_eq!(tree.risk_ratio, Some(tree.nmac_rate / none.nmac_rate));
-    // Path overhead is measured against the nominal mission: none has none.
-    assert!(none.path_overhead_mean.unwrap().abs() < 1e-9);
+    // Path overhead is measured against the nominal mission (Dubins legs at
+    // top speed): none flies it through the simulator's autopilot, whose
+    // lagging response cuts or widens a turn by a few metres, not more.
+    let none_overhead = none.path_overhead_mean.unwrap();
+    assert!(none_overhead.abs() < 0.02, "none overhead {none_overhead}");
+    assert_eq!(none.guided_s_mean, 0.0);
+    assert!(tree.guided_s_mean > 0.0 && tree.hand_backs > 0);
     assert!(tree.path_overhead_mean.unwrap() > 0.0);
 }
 
