@@ -151,10 +151,15 @@ fn set_mode(autopilot: Autopilot, mode: FlightMode) -> MavMessage {
 
 /// The contract's setpoint: velocity + yaw rate, type mask 0x05C7.
 fn setpoint(time_boot_ms: u64, speed: f32, yaw_rate: f32) -> MavMessage {
+    setpoint_along(time_boot_ms, speed, yaw_rate, 0.8f32.atan2(0.6))
+}
+
+/// A velocity + yaw-rate setpoint with the velocity along `course` (rad).
+fn setpoint_along(time_boot_ms: u64, speed: f32, yaw_rate: f32, course: f32) -> MavMessage {
     MavMessage::SET_POSITION_TARGET_LOCAL_NED(SET_POSITION_TARGET_LOCAL_NED_DATA {
         time_boot_ms: time_boot_ms as u32,
-        vx: speed * 0.6,
-        vy: speed * 0.8,
+        vx: speed * course.cos(),
+        vy: speed * course.sin(),
         yaw_rate,
         type_mask: PositionTargetTypemask::from_bits_truncate(0x05C7),
         target_system: 1,
@@ -550,7 +555,10 @@ async fn arducopter_guided_follows_setpoints_then_hovers_after_guid_timeout_and_
             out.push(set_mode(Autopilot::ArdupilotCopter, FlightMode::Guided));
         }
         if (5_000..=15_000).contains(&t) {
-            out.push(setpoint(t, 7.0, 0.05));
+            // As a real daemon does: the velocity along its plan's heading,
+            // which turns at the yaw rate (the copter flies the vector).
+            let course = 0.8f32.atan2(0.6) + 0.05 * (t - 5_000) as f32 / 1000.0;
+            out.push(setpoint_along(t, 7.0, 0.05, course));
         }
         out
     });
@@ -601,7 +609,9 @@ async fn arducopter_guided_follows_setpoints_then_hovers_after_guid_timeout_and_
             .unwrap()
     };
     let course = |t: u64| bearing(at(t), at(t + 1_000));
-    let rate = wrap_angle(course(14_000) - course(8_000)) / 6.0;
+    // (From 10 s: the first 4 s swing the velocity from the mission's
+    // course onto the setpoints' at WPNAV_ACCEL.)
+    let rate = wrap_angle(course(15_000) - course(10_000)) / 5.0;
     assert!((rate - 0.05).abs() < 2e-3, "turn rate {rate}");
     let speed = (at(13_000) - at(12_000)).norm();
     assert!((speed - 7.0).abs() < 0.05, "speed {speed}");
@@ -622,26 +632,31 @@ async fn arducopter_guided_follows_setpoints_then_hovers_after_guid_timeout_and_
         (sample(17.0).turn_rate - 0.05).abs() < 1e-3,
         "still fresh at 17.0 s"
     );
-    assert!(sample(19.0).turn_rate.abs() < 2e-3);
-    assert!((sample(19.0).speed - 7.0).abs() < 1e-3, "speed held");
-    // 3 s after 16.0 s it brakes at WPNAV_ACCEL (2.5 m/s²) and hovers where
-    // it stopped, 10 m on, in GUIDED, and stays there.
-    // (braking from the tick at 19.1 s: 9 ticks of 0.25 m/s by 20.0 s).
+    // The yaw keeps its rate until GUID_TIMEOUT, as ArduCopter's AutoYaw
+    // does, and holds after it.
+    assert!((sample(19.0).turn_rate - 0.05).abs() < 1e-3);
+    assert!((sample(19.0).speed - 7.0).abs() < 0.01, "speed held");
+    assert_eq!(sample(20.0).turn_rate, 0.0);
+    // 3 s after 16.0 s it brakes at WPNAV_ACCEL (2.5 m/s²), the braking
+    // ramping in at PSC_JERK_XY (5 m/s³), and hovers where it stopped,
+    // 12 m on, in GUIDED, and stays there (braking from the tick at 19.1 s:
+    // 0.625 m/s in the ramp's 0.5 s, 1 m/s in the next 0.4 s).
     assert!(
-        (sample(20.0).speed - 4.75).abs() < 1e-6,
+        (5.2..5.6).contains(&sample(20.0).speed),
         "braking {}",
         sample(20.0).speed
     );
-    let stopped = sample(22.0);
-    assert_eq!(stopped.speed, 0.0);
+    let stopped = sample(25.0);
+    // (The square-root controller's last approach is exponential.)
+    assert!(stopped.speed < 0.01, "{}", stopped.speed);
     assert_eq!(stopped.mode, FlightMode::Guided);
     let braked = (stopped.own.position() - sample(19.0).own.position()).norm();
-    assert!((9.0..11.5).contains(&braked), "{braked} m");
+    assert!((11.0..13.5).contains(&braked), "{braked} m");
     let last = report.trajectory.last().unwrap();
-    assert!((last.own.position() - stopped.own.position()).norm() < 1e-9);
+    assert!((last.own.position() - stopped.own.position()).norm() < 0.01);
     assert_eq!(last.mode, FlightMode::Guided);
     // The position on the wire says so too.
-    assert!((at(29_000) - at(23_000)).norm() < 0.05);
+    assert!((at(29_000) - at(25_000)).norm() < 0.05);
     // GUIDED on a velocity: POSITION_TARGET_LOCAL_NED, not GLOBAL_INT.
     assert!(log.position_targets.is_empty());
 }
@@ -709,12 +724,14 @@ async fn px4_refuses_offboard_without_setpoints_and_takes_com_obl_rc_act_when_th
         log.modes.iter().any(|(_, m)| *m == offboard),
         "OFFBOARD in a heartbeat"
     );
-    // And it holds position: braked at MPC_ACC_HOR (3 m/s²) from 8 m/s.
+    // And it holds position: braked at MPC_ACC_HOR (3 m/s²) from 8 m/s,
+    // the braking ramping in at MPC_JERK_AUTO (4 m/s³); centimetres a
+    // second are left while the velocity integrator unwinds.
     let last = report.trajectory.last().unwrap();
-    assert_eq!(last.speed, 0.0);
+    assert!(last.speed < 0.05, "{}", last.speed);
     let lost = report.trajectory.iter().find(|s| s.t_s == 11.2).unwrap();
     let d = (last.own.position() - lost.own.position()).norm();
-    assert!((9.0..13.0).contains(&d), "{d} m");
+    assert!((12.0..15.0).contains(&d), "{d} m");
 
     // The kinder choice stays available.
     let (report, _) = px4_loss_run(Some(FlightMode::Auto)).await;
@@ -780,7 +797,7 @@ async fn a_ground_station_takes_over_and_the_daemon_is_told() {
     );
     let last = report.trajectory.last().unwrap();
     assert!((last.own.position() - p2).norm() <= 1.5, "{:?}", last.own);
-    assert_eq!(last.speed, 0.0);
+    assert!(last.speed < 1e-3, "{}", last.speed);
     // Silent in GUIDED from the fly-to at 50 s to the end at 80 s (the
     // reposition at 15 s and the fly-to are guided commands).
     assert_eq!(report.longest_guided_without_setpoints_ms, 35_000);

@@ -1,34 +1,47 @@
 //! The own aircraft's simulated autopilot: physics, modes, the mission it
 //! flies by itself, and what it does with setpoints and mode commands.
 //!
-//! Physics: the paper's unicycle ([`crate::model::step`]) at a
-//! [`super::clock::TICK_MS`] tick, with a first-order response (time
-//! constant [`RESPONSE_TIME_CONSTANT_S`]) of speed and turn rate to their
-//! commands, both within the encounter's own limits. The own speed limits
-//! are the controller's, not the airframe's: a multicopter (ArduCopter, and
-//! PX4, which is simulated as one) can also stop and hover, braking and
-//! accelerating at [`ARDUCOPTER_WPNAV_ACCEL_MPS2`] / [`PX4_MPC_ACC_HOR_MPS2`]
-//! while it does. Local NED frame, SI units, headings clockwise from north.
+//! Physics: [`super::airframe`], each flavour responding as its firmware's
+//! controllers do with their published default parameters (ArduCopter's
+//! jerk-limited input shaping at `WPNAV_ACCEL` / `PSC_JERK_XY`, PX4
+//! OFFBOARD's unshaped velocity loop within `MPC_TILTMAX_AIR`, ArduPlane's
+//! `RLL2SRV_TCONST` roll response within `ROLL_LIMIT_DEG` and TECS's
+//! airspeed slewing), in the run's wind ([`super::wind`]): a plane flies its
+//! airspeed through the air mass, a multicopter's loops hold its ground
+//! velocity against it. A multicopter follows the setpoint's velocity
+//! vector (not only its speed), and its yaw the yaw rate separately. The
+//! own speed limits are the controller's, not the airframe's: a
+//! multicopter can also stop and hover. Local NED frame, SI units, headings
+//! clockwise from north; [`Autopilot::state`] carries the heading (where the
+//! nose points, what `ATTITUDE.yaw` and `GLOBAL_POSITION_INT.hdg` report),
+//! [`Autopilot::ground_velocity`] the velocity (`vx`, `vy`).
 //!
 //! Modes ([`FlightMode`]):
 //! - AUTO flies the mission at top speed, each leg a Dubins path from where
-//!   the aircraft is to the active waypoint, planned again whenever the active
+//!   the aircraft is (along its track) to the active waypoint, followed on
+//!   the ground track (a multicopter's velocity shaped at `WPNAV_ACCEL` and
+//!   `WPNAV_JERK`, PX4 `MPC_ACC_HOR` and `MPC_JERK_AUTO`), planned again whenever the active
 //!   waypoint changes or AUTO is entered. A waypoint is reached within
 //!   [`crate::sim::ARRIVAL_RADIUS_M`]; after the last one it circles it.
 //!   Waypoints are only reached in AUTO, as on ArduPilot and PX4: a daemon
 //!   that flew the aircraft past one in GUIDED chooses where the mission
 //!   resumes (`MAV_CMD_DO_SET_MISSION_CURRENT`).
-//! - GUIDED / OFFBOARD on a multicopter follows the speed `hypot(vx, vy)` and
-//!   yaw rate of the latest setpoint of a control step (a keep-alive setpoint
-//!   between steps only keeps the stream alive, see [`Setpoint::keepalive`]).
-//!   When no setpoint of any kind has taken effect for one control period,
-//!   the aircraft holds course and speed, as ArduCopter holds its last
-//!   velocity target. The autopilot never goes back to AUTO by itself:
+//! - GUIDED / OFFBOARD on a multicopter follows the velocity `(vx, vy)`
+//!   (its speed within the own limits) and the yaw rate of the latest
+//!   setpoint of a control step; between steps the velocity is turned on at
+//!   the yaw rate, as the daemon's keep-alives interpolated on its plan turn
+//!   it (a keep-alive itself only keeps the stream alive, see
+//!   [`Setpoint::keepalive`]: when it arrives is wall time). When no
+//!   setpoint of any kind has taken effect for one control period, the
+//!   velocity target stays as last heard and the yaw keeps its rate, as
+//!   ArduCopter keeps both until `GUID_TIMEOUT`. The autopilot never goes
+//!   back to AUTO by itself:
 //!   - ArduCopter: [`GUID_TIMEOUT_MS`] (`GUID_TIMEOUT`, default 3 s) after the
 //!     last setpoint it stops and hovers where it stopped, still in GUIDED
 //!     (`ModeGuided::velaccel_control_run` in ArduCopter's `mode_guided.cpp`
-//!     zeroes the velocity target). Entered without a fresh setpoint, it
-//!     stops at once (`ModeGuided::init` zeroes it too).
+//!     zeroes the velocity target and sets the yaw to HOLD), braking through
+//!     the same shaping. Entered without a fresh setpoint, it stops at once
+//!     (`ModeGuided::init` zeroes it too).
 //!   - PX4 enters OFFBOARD only with [`PX4_OFFBOARD_MIN_SETPOINTS`] setpoints
 //!     in the last second and [`COM_OF_LOSS_T_MS`] (`COM_OF_LOSS_T`, default
 //!     1 s) after the last one takes the offboard-loss failsafe,
@@ -37,7 +50,8 @@
 //!     [`super::SitlOptions::px4_offboard_loss_mode`]).
 //!   - A position target (`SET_POSITION_TARGET_GLOBAL_INT`, a ground
 //!     station's "fly to here", or `MAV_CMD_DO_REPOSITION`) flies there at
-//!     top speed, brakes and hovers there, with no timeout (ArduCopter's
+//!     top speed through the position shaping (a square-root controller at
+//!     the shaping's acceleration), stops and hovers there, with no timeout (ArduCopter's
 //!     position controller has none). The latest command wins: a later
 //!     setpoint of a control step replaces it, as on the real autopilot.
 //! - GUIDED on ArduPlane, as `ArduPlane/mode_guided.cpp` has it: entering
@@ -48,10 +62,18 @@
 //!   timeout until the mode changes (`Mode::enter` resets it), a reposition,
 //!   or `HEADING_TYPE_DEFAULT` clears it, back to loitering about the guided
 //!   point; `MAV_CMD_GUIDED_CHANGE_SPEED` latches the airspeed the same way.
+//!   The heading is held as `ModeGuided::update` does: bank `guidedHeading`
+//!   P (5000 cdeg/rad) times the error of the course over ground
+//!   (`HEADING_TYPE_COURSE_OVER_GROUND`, what the daemon sends) or of the
+//!   heading, within `atan(param3 / g)` and `ROLL_LIMIT_DEG`.
 //!   The only 3 s timeouts there (`guided_state.last_forced_rpy_ms`,
 //!   `last_forced_throttle_ms`) are for external roll, pitch and throttle,
 //!   which the simulator does not take; nor does ArduPlane take velocity
 //!   setpoints. Loiters fly at top speed (the cruise speed AUTO flies).
+//!   Its path and circle laws act on the ground track, so that legs and
+//!   loiters hold in wind, with the coordinated turn's bank for the track's
+//!   rate at the ground speed, up to `ROLL_LIMIT_DEG` (not the own
+//!   turn-rate limit, which binds the daemon, not L1).
 //! - LOITER and PX4 POSCTL: a multicopter brakes and hovers where it was
 //!   (PX4 Hold after `MAV_CMD_DO_REPOSITION` flies to the point first); a
 //!   plane circles clockwise from where it was entered. RTL flies to the
@@ -62,7 +84,17 @@
 //! Holding position is a stop and a hover, not a circle, because the
 //! copter itself can stop: the own speed range is only what the controller
 //! may command, and a circle at its lowest speed would wander 75 m from
-//! where the daemon let go, where the real aircraft stays put.
+//! where the daemon let go, where the real aircraft stays put. The hover
+//! is held by the position loop, against the wind.
+//!
+//! Known limitations: the mission's speed is the encounter's top speed,
+//! not `WPNAV_SPEED` / `AIRSPEED_CRUISE` / `MPC_XY_CRUISE`, and the
+//! airspeed range the encounter's, not `AIRSPEED_MIN` / `_MAX` (the
+//! encounter is what the daemon was told); a copter's AUTO legs are the
+//! Dubins paths the daemon predicts, not ArduCopter's S-curves with their
+//! corner acceleration; `MAV_CMD_GUIDED_CHANGE_SPEED`'s acceleration
+//! (param3) is not applied; ArduPlane's L1 (`NAVL1_PERIOD`) is a pure
+//! pursuit here.
 //!
 //! Every time here is simulated time in milliseconds; nothing reads a clock.
 
@@ -70,17 +102,19 @@ use std::collections::VecDeque;
 
 use tracing::{debug, info, warn};
 
-use super::guidance::{Orbit, PathFollower, hold_heading};
+use super::airframe::{
+    ARDUPLANE_GUIDED_HEADING_ACCEL_MIN_MPS2, ARDUPLANE_GUIDED_HEADING_P, ARDUPLANE_ROLL_LIMIT_DEG,
+    Copter, CopterDemand, CopterTarget, G, Plane, PlaneDemand, Shaping, Yaw, bank_for,
+};
+use super::guidance::{Orbit, PathFollower};
 use super::modes::{self, FlightMode};
 use super::report::ModeChangeBy;
 use crate::config::Autopilot as Flavour;
 use crate::dubins::{DubinsError, DubinsPath};
 use crate::link::dialect::{MavCmd, MavResult};
-use crate::model::{Input, Limits, Point, State, bearing};
+use crate::model::{Input, Limits, Point, State, Vector, wrap_angle};
 use crate::sim::ARRIVAL_RADIUS_M;
 
-/// Time constant of the speed and turn-rate response to their commands, s.
-pub const RESPONSE_TIME_CONSTANT_S: f64 = 0.5;
 /// ArduCopter `GUID_TIMEOUT` (default 3 s): this long after the last
 /// setpoint GUIDED stops and hovers (it stays in GUIDED), ms.
 pub const GUID_TIMEOUT_MS: u64 = 3_000;
@@ -92,13 +126,6 @@ pub const COM_OF_LOSS_T_MS: u64 = 1_000;
 pub const COM_OBL_RC_ACT_DEFAULT: FlightMode = FlightMode::PositionHold;
 /// PX4: setpoints needed within the last second before OFFBOARD is accepted.
 pub const PX4_OFFBOARD_MIN_SETPOINTS: usize = 2;
-/// ArduCopter `WPNAV_ACCEL` default (250 cm/s²): how hard it brakes to a
-/// stop and accelerates away from a hover, m/s².
-pub const ARDUCOPTER_WPNAV_ACCEL_MPS2: f64 = 2.5;
-/// PX4 `MPC_ACC_HOR` default (3 m/s²): the same for PX4, m/s².
-pub const PX4_MPC_ACC_HOR_MPS2: f64 = 3.0;
-/// A position target is reached (and hovered over) within this distance, m.
-const POSITION_TARGET_REACHED_M: f64 = 1.0;
 /// Loiter circles have this many times the tightest radius at the loiter speed.
 const LOITER_RADIUS_FACTOR: f64 = 1.25;
 /// How many of the latest setpoint times are kept for PX4's OFFBOARD rule.
@@ -135,6 +162,9 @@ pub(crate) struct Setpoint {
     pub effective_ms: u64,
     /// Commanded speed, m/s (not yet clamped).
     pub speed: f64,
+    /// Direction of the commanded velocity `(vx, vy)`, rad; `None` for a
+    /// nil one, or to take the course flown when it takes effect.
+    pub course: Option<f64>,
     /// Commanded turn rate, rad/s (not yet clamped).
     pub yaw_rate: f64,
     /// Only keeps the stream alive: a lockstepped daemon's setpoint between
@@ -155,9 +185,15 @@ pub(crate) enum Command {
     },
     /// Make mission item `seq` the active one.
     SetMissionCurrent { seq: u16, ack: Option<AckTo> },
-    /// ArduPlane GUIDED: hold this course, rad; `None` (`HEADING_TYPE_DEFAULT`)
-    /// clears it.
-    ChangeHeading { heading: Option<f64>, ack: AckTo },
+    /// ArduPlane GUIDED: hold this course over ground (`over_ground`,
+    /// `HEADING_TYPE_COURSE_OVER_GROUND`) or heading, rad, turning with at
+    /// most `accel` m/s² (`param3`); `None` (`HEADING_TYPE_DEFAULT`) clears it.
+    ChangeHeading {
+        heading: Option<f64>,
+        over_ground: bool,
+        accel: f64,
+        ack: AckTo,
+    },
     /// ArduPlane GUIDED: fly at this speed, m/s.
     ChangeSpeed { speed: f64, ack: AckTo },
     /// `SET_POSITION_TARGET_GLOBAL_INT` with a position only: fly there and hold.
@@ -188,33 +224,24 @@ pub(crate) enum Event {
 pub(crate) enum GuidedTarget {
     /// Flying to a point and holding there.
     Position(Point),
-    /// Following a velocity setpoint: speed (m/s) along the current course,
-    /// and yaw rate (rad/s).
-    Velocity { speed: f64, yaw_rate: f64 },
+    /// Following a velocity setpoint: speed (m/s) along `course` (rad), and
+    /// yaw rate (rad/s).
+    Velocity {
+        course: f64,
+        speed: f64,
+        yaw_rate: f64,
+    },
 }
 
-/// What the current mode asks of the airframe this tick.
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct Steer {
-    /// Speed, m/s (unclamped).
-    v: f64,
-    /// Turn rate, rad/s (unclamped).
-    u: f64,
-    /// A multicopter's stop or hover: the speed may go down to 0, at the
-    /// braking acceleration rather than the first-order response.
-    hover: bool,
+/// The own aircraft's dynamics ([`super::airframe`]).
+#[derive(Debug, Clone)]
+enum Body {
+    Copter(Copter),
+    Plane(Plane),
 }
 
-impl Steer {
-    const BRAKE: Steer = Steer {
-        v: 0.0,
-        u: 0.0,
-        hover: true,
-    };
-
-    fn fly(v: f64, u: f64) -> Self {
-        Self { v, u, hover: false }
-    }
+fn unit(angle: f64) -> Vector {
+    Vector::new(angle.cos(), angle.sin())
 }
 
 /// A position target being flown to.
@@ -297,10 +324,7 @@ impl GuidedSilence {
 pub(crate) struct Autopilot {
     flavour: Flavour,
     limits: Limits,
-    state: State,
-    speed: f64,
-    turn_rate: f64,
-    speed_cmd: f64,
+    body: Body,
     mode: FlightMode,
     mode_since_ms: u64,
     targets: Vec<State>,
@@ -318,6 +342,10 @@ pub(crate) struct Autopilot {
     fly_to: Option<FlyTo>,
     /// ArduPlane GUIDED: the latched course, rad.
     heading_target: Option<f64>,
+    /// ArduPlane GUIDED: whether the latched course is over ground.
+    heading_over_ground: bool,
+    /// ArduPlane GUIDED: the latched course's turn acceleration, m/s².
+    heading_accel: f64,
     /// ArduPlane GUIDED: the latched airspeed, m/s.
     plane_speed: Option<f64>,
     px4_loss_mode: FlightMode,
@@ -342,10 +370,7 @@ impl Autopilot {
         let mut ap = Self {
             flavour,
             limits,
-            state: start,
-            speed: limits.speed_max,
-            turn_rate: 0.0,
-            speed_cmd: limits.speed_max,
+            body: Self::body_at(flavour, limits, start, Vector::zeros()),
             mode: FlightMode::Auto,
             mode_since_ms: 0,
             targets,
@@ -359,6 +384,8 @@ impl Autopilot {
             recent_setpoints: VecDeque::new(),
             fly_to: None,
             heading_target: None,
+            heading_over_ground: true,
+            heading_accel: 0.0,
             plane_speed: None,
             px4_loss_mode,
             loop_mission,
@@ -376,16 +403,76 @@ impl Autopilot {
         Ok(ap)
     }
 
+    /// The dynamics at `start`, at top speed, trimmed for `wind`.
+    fn body_at(flavour: Flavour, limits: Limits, start: State, wind: Vector) -> Body {
+        match flavour {
+            Flavour::ArdupilotPlane => {
+                Body::Plane(Plane::new(start, limits.speed_max, limits, wind))
+            }
+            f => Body::Copter(Copter::new(
+                f == Flavour::Px4,
+                start,
+                limits.speed_max,
+                wind,
+            )),
+        }
+    }
+
+    /// Trims the aircraft at its start for the wind there (a plane crabs
+    /// so that its track is the start heading, a copter's velocity loop
+    /// already holds against it): call before the first tick.
+    pub fn trim_for_wind(&mut self, wind: Vector) {
+        self.body = Self::body_at(self.flavour, self.limits, self.home, wind);
+    }
+
+    /// Position and heading (where the nose points: a copter's yaw, a
+    /// plane's heading), as `ATTITUDE.yaw` and `GLOBAL_POSITION_INT.hdg`
+    /// report it.
     pub fn state(&self) -> State {
-        self.state
+        let (p, heading) = match &self.body {
+            Body::Copter(c) => (c.position(), c.yaw()),
+            Body::Plane(p) => (p.position(), p.heading()),
+        };
+        State::new(p.x, p.y, heading)
     }
 
+    /// Position and course over ground (the yaw in a hover): what the path
+    /// laws steer and new paths start from.
+    fn track_state(&self) -> State {
+        let (p, course) = match &self.body {
+            Body::Copter(c) => (c.position(), c.course()),
+            Body::Plane(p) => (p.position(), p.course()),
+        };
+        State::new(p.x, p.y, course)
+    }
+
+    /// Ground velocity (north, east), m/s: `GLOBAL_POSITION_INT.vx, vy`.
+    pub fn ground_velocity(&self) -> Vector {
+        match &self.body {
+            Body::Copter(c) => c.velocity(),
+            Body::Plane(p) => p.velocity(),
+        }
+    }
+
+    /// Ground speed, m/s.
     pub fn speed(&self) -> f64 {
-        self.speed
+        self.ground_velocity().norm()
     }
 
+    /// Rate of turn of the heading, rad/s (a copter's yaw rate).
     pub fn turn_rate(&self) -> f64 {
-        self.turn_rate
+        match &self.body {
+            Body::Copter(c) => c.yaw_rate(),
+            Body::Plane(p) => p.turn_rate(),
+        }
+    }
+
+    /// Bank angle, rad (right positive): `ATTITUDE.roll`.
+    pub fn roll(&self) -> f64 {
+        match &self.body {
+            Body::Copter(c) => c.roll(),
+            Body::Plane(p) => p.bank(),
+        }
     }
 
     pub fn mode(&self) -> FlightMode {
@@ -428,7 +515,10 @@ impl Autopilot {
         }
         self.setpoint.filter(|_| self.fresh(now)).map(|sp| {
             let flown = self.limits.clamp(Input::new(sp.speed, sp.yaw_rate));
+            let course = sp.course.unwrap_or(0.0)
+                + flown.u * now.saturating_sub(sp.effective_ms) as f64 / 1000.0;
             GuidedTarget::Velocity {
+                course: wrap_angle(course),
                 speed: flown.v,
                 yaw_rate: flown.u,
             }
@@ -437,14 +527,6 @@ impl Autopilot {
 
     fn is_multicopter(&self) -> bool {
         self.flavour != Flavour::ArdupilotPlane
-    }
-
-    /// How hard a multicopter brakes and accelerates in a hover, m/s².
-    fn hover_accel(&self) -> f64 {
-        match self.flavour {
-            Flavour::Px4 => PX4_MPC_ACC_HOR_MPS2,
-            _ => ARDUCOPTER_WPNAV_ACCEL_MPS2,
-        }
     }
 
     fn cruise_radius(&self) -> f64 {
@@ -479,6 +561,7 @@ impl Autopilot {
     /// target replaces it (the latest command wins); a keep-alive does not,
     /// since when it is applied is wall time.
     pub fn apply_setpoint(&mut self, sp: Setpoint) {
+        let sp = self.with_course(sp);
         self.heard(sp.effective_ms);
         self.guided_command(sp.effective_ms);
         if !sp.keepalive
@@ -497,10 +580,19 @@ impl Autopilot {
     /// A keep-alive known only at a later control boundary (over a lossy
     /// link): it proves the stream was alive at its effective time.
     pub fn note_keepalive(&mut self, sp: Setpoint) {
+        let sp = self.with_course(sp);
         self.heard(sp.effective_ms);
         self.guided_command(sp.effective_ms);
         if self.setpoint.is_none() {
             self.setpoint = Some(sp);
+        }
+    }
+
+    /// A setpoint without a direction is flown along the course of now.
+    fn with_course(&self, sp: Setpoint) -> Setpoint {
+        Setpoint {
+            course: Some(sp.course.unwrap_or(self.track_state().heading)),
+            ..sp
         }
     }
 
@@ -588,8 +680,17 @@ impl Autopilot {
                 };
                 ack(to, result, &mut events);
             }
-            Command::ChangeHeading { heading, ack: to } => {
-                let result = self.plane_guided(now, |ap| ap.heading_target = heading);
+            Command::ChangeHeading {
+                heading,
+                over_ground,
+                accel,
+                ack: to,
+            } => {
+                let result = self.plane_guided(now, |ap| {
+                    ap.heading_target = heading;
+                    ap.heading_over_ground = over_ground;
+                    ap.heading_accel = if accel.is_finite() { accel } else { 0.0 };
+                });
                 ack(Some(to), result, &mut events);
             }
             Command::ChangeSpeed { speed, ack: to } => {
@@ -751,22 +852,27 @@ impl Autopilot {
             FlightMode::Loiter | FlightMode::PositionHold | FlightMode::Land => {
                 // A multicopter brakes and hovers here.
                 if !self.is_multicopter() {
-                    self.orbit = Some(Orbit::from_here(&self.state, self.loiter_radius()));
+                    self.orbit = Some(Orbit::from_here(&self.track_state(), self.loiter_radius()));
                 }
             }
             FlightMode::Rtl => {
-                match DubinsPath::to_point(self.state, self.home.position(), self.cruise_radius()) {
+                match DubinsPath::to_point(
+                    self.track_state(),
+                    self.home.position(),
+                    self.cruise_radius(),
+                ) {
                     Ok(path) => self.follower = Some(PathFollower::new(path)),
                     Err(e) => {
                         warn!(error = %e, "sitl: no path home; circling here");
-                        self.orbit = Some(Orbit::from_here(&self.state, self.loiter_radius()));
+                        self.orbit =
+                            Some(Orbit::from_here(&self.track_state(), self.loiter_radius()));
                     }
                 }
             }
             FlightMode::Guided => {
                 self.silence.start(now);
                 if !self.is_multicopter() {
-                    self.orbit = Some(self.plane_guided_orbit(self.state.position()));
+                    self.orbit = Some(self.plane_guided_orbit(self.track_state().position()));
                 } else if !self.fresh(now) {
                     // No velocity target to keep: ArduCopter starts GUIDED
                     // with a zero one.
@@ -783,15 +889,19 @@ impl Autopilot {
         self.follower = None;
         self.orbit = None;
         match self.targets.get(self.active).filter(|_| !self.complete) {
-            Some(target) => match DubinsPath::shortest(self.state, *target, self.cruise_radius()) {
-                Ok(path) => self.follower = Some(PathFollower::new(path)),
-                Err(e) => warn!(error = %e, "sitl: no Dubins path to the waypoint; holding course"),
-            },
+            Some(target) => {
+                match DubinsPath::shortest(self.track_state(), *target, self.cruise_radius()) {
+                    Ok(path) => self.follower = Some(PathFollower::new(path)),
+                    Err(e) => {
+                        warn!(error = %e, "sitl: no Dubins path to the waypoint; holding course")
+                    }
+                }
+            }
             None => {
                 let centre = self
                     .targets
                     .last()
-                    .map_or(self.state.position(), State::position);
+                    .map_or(self.track_state().position(), State::position);
                 self.orbit = Some(Orbit {
                     centre,
                     radius: self.loiter_radius(),
@@ -808,7 +918,7 @@ impl Autopilot {
                 let reached = self
                     .targets
                     .get(self.active)
-                    .is_some_and(|t| self.state.distance_to(t) <= ARRIVAL_RADIUS_M);
+                    .is_some_and(|t| self.track_state().distance_to(t) <= ARRIVAL_RADIUS_M);
                 if reached {
                     events.push(Event::ItemReached {
                         seq: self.active_seq(),
@@ -827,7 +937,7 @@ impl Autopilot {
             }
             FlightMode::Rtl
                 if self.follower.is_some()
-                    && self.state.distance_to(&self.home) <= ARRIVAL_RADIUS_M =>
+                    && self.track_state().distance_to(&self.home) <= ARRIVAL_RADIUS_M =>
             {
                 self.follower = None;
                 self.orbit = Some(Orbit {
@@ -857,23 +967,22 @@ impl Autopilot {
         events
     }
 
-    /// What the current mode asks for at `now`.
-    fn command(&mut self, now: u64) -> Steer {
-        let state = self.state;
+    /// What a multicopter's mode asks of its controllers at `now`.
+    fn copter_demand(&mut self, now: u64) -> CopterDemand {
+        // Stop, hold the point, hold the yaw (GUIDED's timeout sets AutoYaw
+        // HOLD; LOITER and Position mode yaw only on the sticks).
+        let hold = CopterDemand {
+            target: CopterTarget::Velocity {
+                v: Vector::zeros(),
+                a: Vector::zeros(),
+            },
+            shaping: Shaping::Guided,
+            yaw: Yaw::Rate(0.0),
+        };
         match self.mode {
-            FlightMode::Guided if !self.is_multicopter() => {
-                let v = self.plane_speed.unwrap_or(self.limits.speed_max);
-                self.speed_cmd = v;
-                let u = match (self.heading_target, self.orbit) {
-                    (Some(heading), _) => hold_heading(&state, heading),
-                    (None, Some(o)) => o.turn_rate(&state, v),
-                    (None, None) => 0.0,
-                };
-                Steer::fly(v, u)
-            }
             FlightMode::Guided => {
                 if let Some(f) = self.fly_to {
-                    return self.steer_to(f.target);
+                    return self.copter_to(f.target);
                 }
                 let fresh = self.fresh(now);
                 let timeout = GUID_TIMEOUT_MS + self.accounting_lag_ms();
@@ -882,103 +991,168 @@ impl Autopilot {
                         .heard_ms
                         .is_none_or(|h| now.saturating_sub(h) > timeout);
                 match self.setpoint {
-                    Some(sp) if fresh => {
-                        self.speed_cmd = sp.speed;
-                        Steer::fly(sp.speed, sp.yaw_rate)
+                    Some(sp) if fresh => self.copter_velocity(sp, now),
+                    // The last velocity target, as it was last heard, until
+                    // GUID_TIMEOUT (PX4 leaves OFFBOARD before it matters);
+                    // the yaw keeps its rate, as ArduCopter's AutoYaw does.
+                    Some(sp) if !timed_out => {
+                        let last = self.heard_ms.map_or(now, |h| h.min(now));
+                        self.copter_velocity(sp, last)
                     }
-                    // The last velocity target, until GUID_TIMEOUT (PX4
-                    // leaves OFFBOARD before it matters).
-                    Some(_) if !timed_out => Steer::fly(self.speed_cmd, 0.0),
-                    _ => Steer::BRAKE,
+                    _ => hold,
                 }
             }
-            FlightMode::Land => Steer::BRAKE,
-            FlightMode::Loiter | FlightMode::PositionHold if self.is_multicopter() => {
-                match self.fly_to {
-                    Some(f) => self.steer_to(f.target),
-                    None => Steer::BRAKE,
+            FlightMode::Land => hold,
+            FlightMode::Loiter | FlightMode::PositionHold => match self.fly_to {
+                Some(f) => self.copter_to(f.target),
+                None => hold,
+            },
+            _ => {
+                let v = self.path_speed();
+                let track = self.track_state();
+                let u = self
+                    .path_turn_rate(&track, v)
+                    .clamp(-self.limits.turn_rate_max, self.limits.turn_rate_max);
+                let along = unit(track.heading);
+                let right = Vector::new(-along.y, along.x);
+                CopterDemand {
+                    target: CopterTarget::Velocity {
+                        v: along * v,
+                        a: right * (v * u),
+                    },
+                    shaping: Shaping::Auto,
+                    yaw: Yaw::FaceTravel,
                 }
+            }
+        }
+    }
+
+    /// The velocity of setpoint `sp` at `at`: its speed and turn rate
+    /// within the own limits, its direction turned on at its turn rate from
+    /// when it took effect, as the daemon's keep-alives (interpolated on
+    /// its plan) turn it; they are not flown themselves, since when they
+    /// arrive is wall time.
+    fn copter_velocity(&self, sp: Setpoint, at: u64) -> CopterDemand {
+        let flown = self.limits.clamp(Input::new(sp.speed, sp.yaw_rate));
+        let course =
+            sp.course.unwrap_or(0.0) + flown.u * at.saturating_sub(sp.effective_ms) as f64 / 1000.0;
+        let shaping = if self.flavour == Flavour::Px4 {
+            Shaping::Direct
+        } else {
+            Shaping::Guided
+        };
+        CopterDemand {
+            target: CopterTarget::Velocity {
+                v: unit(course) * flown.v,
+                a: Vector::zeros(),
+            },
+            shaping,
+            yaw: Yaw::Rate(flown.u),
+        }
+    }
+
+    /// A multicopter flying to `target` and holding there, at most at top
+    /// speed.
+    fn copter_to(&self, target: Point) -> CopterDemand {
+        CopterDemand {
+            target: CopterTarget::Point {
+                at: target,
+                speed: self.limits.speed_max,
+            },
+            shaping: Shaping::Guided,
+            yaw: Yaw::FaceTravel,
+        }
+    }
+
+    /// The speed a path or circle is flown at: the lowest in a hold (and
+    /// on the circle at the end), else the top (the mission's cruise).
+    fn path_speed(&self) -> f64 {
+        let slow = matches!(self.mode, FlightMode::Loiter | FlightMode::PositionHold)
+            || (self.follower.is_none() && self.orbit.is_some());
+        if slow {
+            self.limits.speed_min
+        } else {
+            self.limits.speed_max
+        }
+    }
+
+    /// The turn rate of the track that follows the path or circle.
+    fn path_turn_rate(&mut self, track: &State, speed: f64) -> f64 {
+        if let Some(f) = self.follower.as_mut() {
+            f.turn_rate(track, speed)
+        } else if let Some(o) = self.orbit {
+            o.turn_rate(track, speed)
+        } else {
+            0.0
+        }
+    }
+
+    /// What a plane's mode asks of it: an airspeed and a bank angle. The
+    /// path and circle laws act on the ground track (course and ground
+    /// speed), as L1 does, so that they hold in wind; the bank is the
+    /// coordinated turn's for the track's rate at the ground speed.
+    fn plane_demand(&mut self) -> PlaneDemand {
+        let track = self.track_state();
+        let ground_speed = self.speed();
+        match self.mode {
+            FlightMode::Guided => {
+                let airspeed = self.plane_speed.unwrap_or(self.limits.speed_max);
+                let bank = match (self.heading_target, self.orbit) {
+                    (Some(h), _) => self.plane_heading_bank(h),
+                    (None, Some(o)) => bank_for(ground_speed, o.turn_rate(&track, ground_speed)),
+                    (None, None) => 0.0,
+                };
+                PlaneDemand { airspeed, bank }
             }
             _ => {
-                let slow = matches!(self.mode, FlightMode::Loiter | FlightMode::PositionHold)
-                    || (self.follower.is_none() && self.orbit.is_some());
-                let v = if slow {
-                    self.limits.speed_min
-                } else {
-                    self.limits.speed_max
-                };
-                self.speed_cmd = v;
-                let u = if let Some(f) = self.follower.as_mut() {
-                    f.turn_rate(&state, v)
-                } else if let Some(o) = self.orbit {
-                    o.turn_rate(&state, v)
-                } else {
-                    0.0
-                };
-                Steer::fly(v, u)
+                let airspeed = self.path_speed();
+                let u = self.path_turn_rate(&track, ground_speed);
+                PlaneDemand {
+                    airspeed,
+                    bank: bank_for(ground_speed, u),
+                }
             }
         }
     }
 
-    /// A multicopter flying to `target` and stopping there: top speed,
-    /// slowing so as to stop at it with the hover acceleration, and slower
-    /// still while it faces away (it turns toward the point at a standstill
-    /// rather than circle it).
-    fn steer_to(&self, target: Point) -> Steer {
-        let d = (target - self.state.position()).norm();
-        if d <= POSITION_TARGET_REACHED_M {
-            return Steer::BRAKE;
-        }
-        let to = bearing(self.state.position(), target);
-        let facing = (to - self.state.heading).cos().max(0.0);
-        let v = self
-            .limits
-            .speed_max
-            .min((2.0 * self.hover_accel() * (d - POSITION_TARGET_REACHED_M)).sqrt())
-            * facing;
-        Steer {
-            v,
-            u: hold_heading(&self.state, to),
-            hover: true,
-        }
+    /// ArduPlane GUIDED's heading hold (`ModeGuided::update`): bank
+    /// `guidedHeading` P times the error of the course over ground (or of
+    /// the heading), within the command's acceleration's bank and
+    /// `ROLL_LIMIT_DEG`.
+    fn plane_heading_bank(&self, target: f64) -> f64 {
+        let (course, heading) = match &self.body {
+            Body::Plane(p) => (p.course(), p.heading()),
+            Body::Copter(c) => (c.course(), c.yaw()),
+        };
+        let flown = if self.heading_over_ground {
+            course
+        } else {
+            heading
+        };
+        let error = wrap_angle(target - flown);
+        let accel = self
+            .heading_accel
+            .max(ARDUPLANE_GUIDED_HEADING_ACCEL_MIN_MPS2);
+        let limit = (accel / G)
+            .atan()
+            .min(ARDUPLANE_ROLL_LIMIT_DEG.to_radians());
+        let p = (ARDUPLANE_GUIDED_HEADING_P / 100.0).to_radians();
+        (p * error).clamp(-limit, limit)
     }
 
-    /// Flies from `now` for `dt_s` seconds.
-    pub fn integrate(&mut self, now: u64, dt_s: f64) {
-        let steer = self.command(now);
-        let lowest = if steer.hover {
-            0.0
+    /// Flies from `now` for `dt_s` seconds in `wind` (m/s, north, east).
+    pub fn integrate(&mut self, now: u64, dt_s: f64, wind: Vector) {
+        if self.is_multicopter() {
+            let demand = self.copter_demand(now);
+            if let Body::Copter(c) = &mut self.body {
+                c.step(demand, wind, dt_s);
+            }
         } else {
-            self.limits.speed_min
-        };
-        let v = if steer.v.is_nan() {
-            lowest
-        } else {
-            steer.v.clamp(lowest, self.limits.speed_max)
-        };
-        let u = self.limits.clamp(Input::new(v, steer.u)).u;
-        let alpha = 1.0 - (-dt_s / RESPONSE_TIME_CONSTANT_S).exp();
-        // Stopping, hovering, and getting going again from below the
-        // controller's lowest speed: at the multicopter's acceleration.
-        let slow = self.is_multicopter() && self.speed < self.limits.speed_min;
-        if steer.hover || slow {
-            let step = self.hover_accel() * dt_s;
-            self.speed += (v - self.speed).clamp(-step, step);
-        } else {
-            self.speed += alpha * (v - self.speed);
+            let demand = self.plane_demand();
+            if let Body::Plane(p) = &mut self.body {
+                p.step(demand, wind, dt_s);
+            }
         }
-        self.turn_rate += alpha * (u - self.turn_rate);
-        // Only a multicopter flies below the controller's lowest speed.
-        let floor = if self.is_multicopter() {
-            0.0
-        } else {
-            self.limits.speed_min
-        };
-        let flown = Input::new(
-            self.speed.clamp(floor, self.limits.speed_max),
-            self.limits.clamp(Input::new(v, self.turn_rate)).u,
-        );
-        self.state = crate::model::step(self.state, flown, dt_s);
     }
 }
 
@@ -1005,7 +1179,7 @@ mod tests {
         let mut t = from;
         while t < to {
             events.extend(ap.update(t));
-            ap.integrate(t, 0.1);
+            ap.integrate(t, 0.1, Vector::zeros());
             t += 100;
         }
         events
@@ -1043,6 +1217,7 @@ mod tests {
                 stamp_ms: k * 1_000,
                 effective_ms: k * 1_000,
                 speed: 7.0,
+                course: None,
                 yaw_rate: 0.05,
                 keepalive: false,
             });
@@ -1051,32 +1226,45 @@ mod tests {
         assert!((ap.turn_rate() - 0.05).abs() < 1e-3);
         assert!((ap.speed() - 7.0).abs() < 0.05);
         // The last setpoint, at 9 s, is stale after 10 s: the aircraft holds
-        // course and speed until GUID_TIMEOUT, 3 s after that setpoint.
-        let events = run(&mut ap, 10_000, 12_000);
+        // the velocity target as last heard until GUID_TIMEOUT, 3 s after
+        // that setpoint, and the yaw keeps turning (ArduCopter's AutoYaw
+        // holds its rate until the timeout).
+        // (The velocity settles on the held target with the shaping's lag.)
+        let events = run(&mut ap, 10_000, 11_000);
         assert_eq!(events, vec![]);
-        assert!(ap.turn_rate().abs() < 0.01, "{}", ap.turn_rate());
+        let course = |ap: &Autopilot| ap.ground_velocity().y.atan2(ap.ground_velocity().x);
+        let held = course(&ap);
+        let events = run(&mut ap, 11_000, 12_000);
+        assert_eq!(events, vec![]);
+        assert!((course(&ap) - held).abs() < 0.01, "the velocity is held");
+        assert!((ap.turn_rate() - 0.05).abs() < 1e-3, "{}", ap.turn_rate());
         assert!((ap.speed() - 7.0).abs() < 0.05);
         let let_go = ap.state();
-        // At 12 s it brakes at WPNAV_ACCEL (7 m/s in 2.8 s, 9.8 m) and
-        // hovers there: no mode change, ever.
-        let events = run(&mut ap, 12_000, 15_000);
+        // At 12 s it brakes at WPNAV_ACCEL with PSC_JERK_XY (7 m/s: 9.8 m
+        // at the acceleration, about 0.25 s more of 7 m/s for the jerk and
+        // the square-root controller's last approach) and hovers there: no
+        // mode change, ever.
+        let events = run(&mut ap, 12_000, 20_000);
         assert_eq!(events, vec![]);
-        assert_eq!(ap.speed(), 0.0);
+        // (The square-root controller's last approach is exponential.)
+        assert!(ap.speed() < 1e-3, "{}", ap.speed());
+        assert_eq!(ap.turn_rate(), 0.0);
         let stopped = ap.state();
         let braking = stopped.distance_to(&let_go);
         // A tick at 7 m/s (the timeout is passed after 12.0 s), then the
         // braking distance.
-        assert!((9.5..11.5).contains(&braking), "{braking} m");
-        let events = run(&mut ap, 15_000, 300_000);
+        assert!((11.0..13.5).contains(&braking), "{braking} m");
+        let events = run(&mut ap, 20_000, 300_000);
         assert_eq!(events, vec![]);
         assert_eq!(ap.mode(), FlightMode::Guided);
-        assert!(ap.state().distance_to(&stopped) < 1e-6, "it drifted");
+        assert!(ap.state().distance_to(&stopped) < 0.01, "it drifted");
         assert_eq!(ap.longest_guided_silence_ms(300_000), 291_000);
-        // Setpoints again: it gets going from the hover at WPNAV_ACCEL up
-        // to the controller's lowest speed, then as usual.
+        // Setpoints again: it gets going from the hover, its acceleration
+        // ramping at PSC_JERK_XY (2.5 m/s² after 0.5 s), then at
+        // WPNAV_ACCEL: 1.9 m/s after a second, 8 m/s some 5 s later.
         stream(&mut ap, 300_000, 301_000, 8.0, 0.0);
-        assert!((ap.speed() - 2.5).abs() < 0.01, "{}", ap.speed());
-        stream(&mut ap, 301_000, 305_000, 8.0, 0.0);
+        assert!((ap.speed() - 1.875).abs() < 0.1, "{}", ap.speed());
+        stream(&mut ap, 301_000, 307_000, 8.0, 0.0);
         assert!((ap.speed() - 8.0).abs() < 0.05, "{}", ap.speed());
     }
 
@@ -1094,10 +1282,11 @@ mod tests {
         );
         let entered = ap.state();
         run(&mut ap, 5_000, 60_000);
-        assert_eq!(ap.speed(), 0.0);
-        // 9 m/s braked at 2.5 m/s²: 16 m (plus a tick).
+        assert!(ap.speed() < 1e-6, "{}", ap.speed());
+        // 9 m/s braked at WPNAV_ACCEL: 16.2 m, plus about 0.25 s of 9 m/s
+        // for PSC_JERK_XY's ramp and the last approach, plus a tick.
         let d = ap.state().distance_to(&entered);
-        assert!((15.0..18.5).contains(&d), "{d} m");
+        assert!((17.0..20.0).contains(&d), "{d} m");
         assert_eq!(ap.mode(), FlightMode::Guided);
     }
 
@@ -1106,6 +1295,7 @@ mod tests {
             stamp_ms,
             effective_ms: stamp_ms + 100,
             speed: 8.0,
+            course: None,
             yaw_rate,
             keepalive,
         }
@@ -1141,11 +1331,14 @@ mod tests {
         run(&mut ap, 4_100, 6_000);
         assert_eq!(ap.mode(), FlightMode::Guided);
         assert!((ap.turn_rate() + 0.08).abs() < 1e-3, "{}", ap.turn_rate());
-        // Without more the setpoint goes stale at 6.1 s: the turn dies away
-        // (GUID_TIMEOUT, 3 s after 4.1 s, has not come yet).
+        // Without more the setpoint goes stale at 6.1 s: the velocity is
+        // held, and the yaw turns on until GUID_TIMEOUT (3 s and the
+        // period the accounting lags after 4.1 s), then stops.
         run(&mut ap, 6_000, 7_000);
         assert_eq!(ap.mode(), FlightMode::Guided);
-        assert!(ap.turn_rate() > -0.03, "{}", ap.turn_rate());
+        assert!((ap.turn_rate() + 0.08).abs() < 1e-3, "{}", ap.turn_rate());
+        run(&mut ap, 7_000, 9_500);
+        assert_eq!(ap.turn_rate(), 0.0);
     }
 
     #[test]
@@ -1196,6 +1389,8 @@ mod tests {
         };
         let heading = Command::ChangeHeading {
             heading: Some(std::f64::consts::FRAC_PI_2),
+            over_ground: true,
+            accel: 0.9,
             ack: to,
         };
         let failed = ap.apply_command(0, heading);
@@ -1270,6 +1465,7 @@ mod tests {
                 stamp_ms: t,
                 effective_ms: t,
                 speed: 8.0,
+                course: None,
                 yaw_rate: 0.0,
                 keepalive: false,
             });
@@ -1316,6 +1512,7 @@ mod tests {
                 stamp_ms: t,
                 effective_ms: t,
                 speed,
+                course: None,
                 yaw_rate,
                 keepalive: t % 1_000 != 0,
             });
@@ -1347,10 +1544,11 @@ mod tests {
         let lost = ap.state();
         let events = run(&mut ap, 11_100, 200_000);
         assert_eq!(events, [], "it never goes back to the mission by itself");
-        assert_eq!(ap.speed(), 0.0);
-        // 8 m/s braked at MPC_ACC_HOR: 11 m.
+        assert!(ap.speed() < 1e-6, "{}", ap.speed());
+        // 8 m/s braked at MPC_ACC_HOR: 10.7 m, plus about 0.4 s of 8 m/s
+        // for MPC_JERK_AUTO's ramp and the last approach.
         let d = ap.state().distance_to(&lost);
-        assert!((9.0..13.0).contains(&d), "{d} m");
+        assert!((12.0..15.0).contains(&d), "{d} m");
         assert_eq!(ap.longest_guided_silence_ms(200_000), 1_100);
         assert_eq!(com_obl_rc_act(0), Some(COM_OBL_RC_ACT_DEFAULT));
         assert_eq!(com_obl_rc_act(5), Some(FlightMode::Loiter));
@@ -1368,7 +1566,7 @@ mod tests {
         let mut t = 10_000;
         while t < 400_000 {
             assert_eq!(ap.update(t), []);
-            ap.integrate(t, 0.1);
+            ap.integrate(t, 0.1, Vector::zeros());
             farthest = farthest.max((ap.state().position() - entry).norm());
             t += 100;
         }
@@ -1387,6 +1585,8 @@ mod tests {
             t,
             Command::ChangeHeading {
                 heading: Some(east),
+                over_ground: true,
+                accel: 0.9,
                 ack: to,
             },
         );
@@ -1407,6 +1607,8 @@ mod tests {
             t,
             Command::ChangeHeading {
                 heading: None,
+                over_ground: true,
+                accel: 0.9,
                 ack: to,
             },
         );
@@ -1454,6 +1656,7 @@ mod tests {
                 stamp_ms: 4_000 + 100 * k,
                 effective_ms: 5_000 + 100 * k,
                 speed: 9.0,
+                course: None,
                 yaw_rate: 0.0,
                 keepalive: true,
             });
@@ -1466,7 +1669,7 @@ mod tests {
         assert_eq!(events, []);
         let d = (ap.state().position() - target).norm();
         assert!(d <= 1.5, "{d} m from the target");
-        assert_eq!(ap.speed(), 0.0);
+        assert!(ap.speed() < 1e-6, "{}", ap.speed());
         // A keep-alive does not take it back; a setpoint of a control step
         // after it wins.
         stream(&mut ap, 120_500, 121_000, 8.0, 0.0);
@@ -1561,6 +1764,7 @@ mod tests {
             stamp_ms,
             effective_ms: stamp_ms + 500,
             speed: 8.0,
+            course: None,
             yaw_rate: 0.0,
             keepalive,
         };
@@ -1582,7 +1786,7 @@ mod tests {
             if t == 1_500 {
                 events.extend(ap.apply_command(t, set_mode(offboard)));
             }
-            ap.integrate(t, 0.1);
+            ap.integrate(t, 0.1, Vector::zeros());
             t += 100;
         }
         let changes: Vec<(FlightMode, ModeChangeBy)> = events
@@ -1624,5 +1828,81 @@ mod tests {
         assert_eq!(s.longest_ms(1_010_050), 1_200);
         s.note(1_012_000);
         assert_eq!(s.longest_ms(1_012_000), 2_000);
+    }
+
+    fn run_in_wind(ap: &mut Autopilot, from: u64, to: u64, wind: Vector) -> Vec<Event> {
+        let mut events = Vec::new();
+        let mut t = from;
+        while t < to {
+            events.extend(ap.update(t));
+            ap.integrate(t, 0.1, wind);
+            t += 100;
+        }
+        events
+    }
+
+    #[test]
+    fn in_wind_a_plane_crabs_flies_its_mission_and_loiters_over_the_ground() {
+        // 4 m/s from the west on a 6-9 m/s aircraft.
+        let wind = Vector::new(0.0, 4.0);
+        let mut ap = Autopilot::new(
+            Flavour::ArdupilotPlane,
+            OWNSHIP_LIMITS,
+            State::new(0.0, 0.0, 0.0),
+            vec![
+                State::new(800.0, 300.0, 0.0),
+                State::new(300.0, -600.0, 3.0),
+            ],
+            1_000,
+            FlightMode::Auto,
+            false,
+        )
+        .unwrap();
+        ap.trim_for_wind(wind);
+        // Heading and track differ; GLOBAL_POSITION_INT reports the ground
+        // velocity, the air velocity plus the wind.
+        let g = ap.ground_velocity();
+        assert!(g.y.abs() < 1e-9 && ap.state().heading < -0.4, "{g:?}");
+        let events = run_in_wind(&mut ap, 0, 600_000, wind);
+        assert!(
+            events.contains(&Event::ItemReached { seq: 1 }),
+            "{events:?}"
+        );
+        assert!(events.contains(&Event::MissionComplete), "{events:?}");
+        // GUIDED: the loiter about the entry point holds over the ground.
+        let entry = ap.state().position();
+        ap.apply_command(600_000, set_mode(15));
+        run_in_wind(&mut ap, 600_000, 900_000, wind);
+        let radius = LOITER_RADIUS_FACTOR * OWNSHIP_LIMITS.turn_radius(9.0);
+        let mut far: f64 = 0.0;
+        let mut t = 900_000;
+        while t < 1_000_000 {
+            run_in_wind(&mut ap, t, t + 100, wind);
+            far = far.max((ap.state().position() - entry).norm());
+            t += 100;
+        }
+        assert!(far < radius + 40.0, "{far} m from the guided point");
+        // Never banked past ROLL_LIMIT_DEG.
+        assert!(ap.roll().abs() <= ARDUPLANE_ROLL_LIMIT_DEG.to_radians() + 1e-9);
+    }
+
+    #[test]
+    fn in_wind_a_copter_hovers_on_its_point() {
+        let wind = Vector::new(3.0, -2.0);
+        let mut ap = copter(vec![State::new(5_000.0, 0.0, 0.0)]);
+        ap.trim_for_wind(wind);
+        run_in_wind(&mut ap, 0, 5_000, wind);
+        ap.apply_command(5_000, set_mode(5));
+        run_in_wind(&mut ap, 5_000, 30_000, wind);
+        let held = ap.state().position();
+        run_in_wind(&mut ap, 30_000, 120_000, wind);
+        assert!((ap.state().position() - held).norm() < 0.05);
+        assert!(ap.speed() < 0.01, "{}", ap.speed());
+        // A gust it was not trimmed for pushes it, and the loop brings it back.
+        run_in_wind(&mut ap, 120_000, 125_000, wind + Vector::new(3.0, 0.0));
+        let pushed = (ap.state().position() - held).norm();
+        assert!(pushed > 0.02, "{pushed}");
+        run_in_wind(&mut ap, 125_000, 200_000, wind);
+        assert!((ap.state().position() - held).norm() < 0.1);
     }
 }

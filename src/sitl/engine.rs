@@ -92,6 +92,9 @@ pub(super) struct Engine {
     pub autopilot: Autopilot,
     pub own_mission: MissionServer,
     pub traffic: Traffic,
+    /// The wind on the own aircraft (the traffic builds its own from the
+    /// same spec and seed: the same air mass).
+    wind: super::wind::WindField,
     pub queue: Vec<Pending>,
     pub arrivals: u64,
     /// Simulated time of the latest telemetry sent.
@@ -131,7 +134,8 @@ impl Engine {
         let encounter = &options.encounter;
         let frame = encounter.local_frame()?;
         let start = encounter.ownship.start_state();
-        let autopilot = Autopilot::new(
+        let mut wind = super::wind::WindField::new(options.wind, options.seed, TICK_MS);
+        let mut autopilot = Autopilot::new(
             options.autopilot,
             encounter.ownship.limits(),
             start,
@@ -140,6 +144,7 @@ impl Engine {
             options.px4_offboard_loss_mode,
             options.loop_mission,
         )?;
+        autopilot.trim_for_wind(wind.at(0));
         let own_mission = MissionServer::for_targets(
             options.autopilot,
             &frame,
@@ -213,6 +218,7 @@ impl Engine {
             autopilot,
             own_mission,
             traffic,
+            wind,
             queue: Vec::new(),
             arrivals: 0,
             sent: None,
@@ -339,7 +345,8 @@ impl Engine {
             }
             self.ground_station_acts(t).await;
             self.apply_due(t).await;
-            self.autopilot.integrate(t, TICK_MS as f64 / 1000.0);
+            let wind = self.wind.at(t);
+            self.autopilot.integrate(t, TICK_MS as f64 / 1000.0, wind);
             t += TICK_MS;
             let deadline = self.pacer.deadline(t);
             if self.wait(deadline, Until::Deadline, &mut stop).await == Woke::Shutdown {
@@ -765,22 +772,27 @@ impl Engine {
                         batch.push((own, m));
                     }
                 }
-                Some(GuidedTarget::Velocity { speed, yaw_rate }) => {
+                Some(GuidedTarget::Velocity {
+                    course,
+                    speed,
+                    yaw_rate,
+                }) => {
                     batch.push((
                         own,
-                        wire::position_target_local(t_boot, s.heading, speed, yaw_rate),
+                        wire::position_target_local(t_boot, course, speed, yaw_rate),
                     ));
                 }
                 None => {}
             }
         }
-        let (v, u) = (self.autopilot.speed(), self.autopilot.turn_rate());
-        batch.push((own, wire::attitude(t_boot, &s, v, u)));
+        let (roll, u) = (self.autopilot.roll(), self.autopilot.turn_rate());
+        batch.push((own, wire::attitude(t_boot, &s, roll, u)));
         if self.outages.position_lost(t) {
             self.out.send_all(batch).await;
             return;
         }
-        if let Some(m) = wire::global_position(&self.frame, t_boot, &s, v) {
+        let v = self.autopilot.ground_velocity();
+        if let Some(m) = wire::global_position_moving(&self.frame, t_boot, &s, v) {
             self.last_position = Some(m.clone());
             batch.push((own, m));
         }

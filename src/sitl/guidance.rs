@@ -124,11 +124,6 @@ impl Orbit {
     }
 }
 
-/// The turn rate that brings `state` onto `heading` (rad), unbounded.
-pub fn hold_heading(state: &State, heading: f64) -> f64 {
-    HEADING_GAIN * wrap_angle(heading - state.heading)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

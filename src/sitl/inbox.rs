@@ -273,6 +273,9 @@ impl Engine {
             f64::from(m.vx).hypot(f64::from(m.vy)),
             f64::from(m.yaw_rate),
         );
+        // The direction of the velocity is flown too (a copter's controller
+        // follows the vector); a nil one has none.
+        let course = (speed > 1e-6).then(|| f64::from(m.vy).atan2(f64::from(m.vx)));
         if !self.autopilot.within_limits(speed, yaw_rate) {
             // Flown clamped, as an autopilot would; counted, because the
             // daemon promises to stay within the limits.
@@ -290,6 +293,7 @@ impl Engine {
             stamp_ms,
             effective_ms: stamp_ms + self.command_delay_ms(),
             speed,
+            course,
             yaw_rate,
             keepalive: self.lockstep.daemon_seen()
                 && !self
@@ -422,7 +426,14 @@ impl Engine {
                 };
                 match heading {
                     Some(heading) => {
-                        let cmd = Command::ChangeHeading { heading, ack };
+                        // param3: the turn's acceleration limit, which
+                        // ArduPlane turns into its bank limit.
+                        let cmd = Command::ChangeHeading {
+                            heading,
+                            over_ground: p[0] == 0.0,
+                            accel: f64::from(p[2]),
+                            ack,
+                        };
                         self.enqueue(at, PendingItem::Command(cmd));
                     }
                     None => {

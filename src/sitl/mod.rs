@@ -6,15 +6,15 @@
 //! ```text
 //!  encounter ─► traffic (Dubins routes + seeded disturbance) ─► ADSB_VEHICLE, UTM_GLOBAL_POSITION,
 //!          │                                                    route intruders' HEARTBEAT/position/mission
-//!          └► autopilot (unicycle + lag; AUTO/GUIDED/LOITER/RTL) ─► HEARTBEAT, GLOBAL_POSITION_INT,
+//!          └► autopilot (firmware dynamics + wind; AUTO/GUIDED/…) ─► HEARTBEAT, GLOBAL_POSITION_INT,
 //!                  ▲                                                ATTITUDE, MISSION_CURRENT, mission server
 //!                  └── setpoints, mode and mission commands, CAS_TICK ◄── daemon
 //! ```
 //!
 //! The wire behaviour is `notes/contract.md` (system 1 / component 1, ADS-B
 //! as component 156, route intruders as systems 101 up); module by module:
-//! `autopilot` (the own aircraft), `guidance` (its path
-//! following), [`modes`] (mode numbers per flavour), `mission` (the mission
+//! `autopilot` (the own aircraft's modes), `airframe` (its dynamics per
+//! flavour), `guidance` (its path following), [`wind`], [`modes`] (mode numbers per flavour), `mission` (the mission
 //! protocol server), `traffic`, [`ground_station`] (a scripted pilot),
 //! `clock` (simulated time, pacing, lockstep), `wire` (speaking as several
 //! components on one link), [`report`].
@@ -35,7 +35,22 @@
 //! position already holds everything else of the instant.
 //!
 //! Where the daemon's safety depends on it, the autopilot does what the real
-//! ones do (see `autopilot` for the sources):
+//! ones do (see `autopilot` and `airframe` for the sources), and it is
+//! never quicker than they are:
+//! - ArduCopter follows a velocity setpoint's vector through its input
+//!   shaping, accelerating at most at `WPNAV_ACCEL` (2.5 m/s²) with the
+//!   acceleration changing at most at `PSC_JERK_XY` (5 m/s³); its yaw rate
+//!   within `ATC_SLEW_YAW`, reached at `ATC_ACCEL_Y_MAX`. PX4 OFFBOARD
+//!   velocity goes unshaped to its velocity loop (`MPC_XY_VEL_P_ACC` 1.8,
+//!   within `MPC_TILTMAX_AIR` 45°, as PX4 does; `MPC_ACC_HOR` shapes only
+//!   its own trajectories). ArduPlane banks with `RLL2SRV_TCONST` (0.5 s)
+//!   up to `ROLL_LIMIT_DEG` (45°), turning at `g tan(bank) / V`, and TECS
+//!   slews its airspeed.
+//! - Wind ([`SitlOptions::wind`]): a plane flies through the air mass
+//!   (heading and track differ; its legs and loiters are flown over the
+//!   ground); a multicopter's loops regulate ground velocity, the wind a
+//!   disturbance they reject with their lag. `GLOBAL_POSITION_INT` carries
+//!   the ground velocity, `ATTITUDE.yaw` and `hdg` the heading.
 //! - ArduCopter GUIDED holds the last velocity for `GUID_TIMEOUT` (3 s,
 //!   [`GUID_TIMEOUT_MS`]) after the last setpoint, then brakes and hovers,
 //!   still in GUIDED: it never goes back to AUTO by itself.
@@ -56,8 +71,8 @@
 //!   command wins, from whoever it comes.
 //!
 //! Differences from real autopilots (beyond the kinematic model):
-//! - A multicopter's hold is a stop and a hover (it brakes at `WPNAV_ACCEL` /
-//!   `MPC_ACC_HOR`); a plane's holds are circles. RTL and the end of the
+//! - A multicopter's hold is a stop and a hover (it brakes through the same
+//!   shaping, at `WPNAV_ACCEL` / `MPC_ACC_HOR`); a plane's holds are circles. RTL and the end of the
 //!   mission circle for every flavour (a real copter would land or hover).
 //! - GUIDED streams `POSITION_TARGET_GLOBAL_INT` (a position target) or
 //!   `POSITION_TARGET_LOCAL_NED` (a velocity) at 1 Hz on a multicopter;
@@ -137,6 +152,7 @@
 //! grace of wall time per control step. ADS-B effects apply to
 //! `ADSB_VEHICLE` only (UTM reports are exact); all traffic is flat.
 
+mod airframe;
 mod autopilot;
 mod clock;
 mod engine;
@@ -160,9 +176,16 @@ use std::time::Duration;
 
 use thiserror::Error;
 
+pub use self::airframe::{
+    ARDUCOPTER_ANGLE_MAX_DEG, ARDUCOPTER_ATC_ACCEL_Y_MAX_DEGSS, ARDUCOPTER_ATC_SLEW_YAW_DEGS,
+    ARDUCOPTER_PSC_JERK_XY_MPS3, ARDUCOPTER_WPNAV_ACCEL_MPS2, ARDUCOPTER_WPNAV_JERK_MPS3,
+    ARDUPLANE_RLL2SRV_TCONST_S, ARDUPLANE_ROLL_LIMIT_DEG, ARDUPLANE_TECS_CLMB_MAX_MPS,
+    ARDUPLANE_TECS_SINK_MIN_MPS, ARDUPLANE_TECS_TIME_CONST_S, COPTER_DRAG_PER_S,
+    PX4_MPC_ACC_HOR_MPS2, PX4_MPC_JERK_AUTO_MPS3, PX4_MPC_TILTMAX_AIR_DEG, PX4_MPC_XY_VEL_P_ACC,
+};
 pub use self::autopilot::{
-    ARDUCOPTER_WPNAV_ACCEL_MPS2, COM_OBL_RC_ACT_DEFAULT, COM_OF_LOSS_T_MS, GUID_TIMEOUT_MS,
-    PX4_MPC_ACC_HOR_MPS2, PX4_OFFBOARD_MIN_SETPOINTS, RESPONSE_TIME_CONSTANT_S, com_obl_rc_act,
+    COM_OBL_RC_ACT_DEFAULT, COM_OF_LOSS_T_MS, GUID_TIMEOUT_MS, PX4_OFFBOARD_MIN_SETPOINTS,
+    com_obl_rc_act,
 };
 pub use self::clock::TICK_MS;
 pub use self::faults::{TrafficBehaviour, TrafficFault, TrafficGenerator};

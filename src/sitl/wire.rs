@@ -34,7 +34,7 @@ use crate::link::dialect::{
     PositionTargetTypemask, SET_POSITION_TARGET_GLOBAL_INT_DATA,
 };
 use crate::link::{Link, LinkError, MavHeader, MavMessage, Signing};
-use crate::model::Point;
+use crate::model::{Point, Vector};
 use crate::model::{State, wrap_angle, wrap_heading};
 
 use super::clock::take_due;
@@ -220,6 +220,19 @@ pub(crate) fn global_position(
     state: &State,
     speed: f64,
 ) -> Option<MavMessage> {
+    let velocity = Vector::new(speed * state.heading.cos(), speed * state.heading.sin());
+    global_position_moving(frame, time_boot_ms, state, velocity)
+}
+
+/// `GLOBAL_POSITION_INT` of an aircraft at `state` (`hdg` its heading)
+/// moving at `velocity` over the ground (m/s, north, east), which in wind
+/// or a crab is not along the heading.
+pub(crate) fn global_position_moving(
+    frame: &LocalFrame,
+    time_boot_ms: u64,
+    state: &State,
+    velocity: Vector,
+) -> Option<MavMessage> {
     let g = frame.from_local(state.position()).ok()?;
     Some(MavMessage::GLOBAL_POSITION_INT(GLOBAL_POSITION_INT_DATA {
         time_boot_ms: time_boot_ms as u32,
@@ -227,8 +240,8 @@ pub(crate) fn global_position(
         lon: deg_e7(g.lon_deg),
         alt: (frame.origin().alt_m * 1000.0).round() as i32,
         relative_alt: 0,
-        vx: cm_s(speed * state.heading.cos()),
-        vy: cm_s(speed * state.heading.sin()),
+        vx: cm_s(velocity.x),
+        vy: cm_s(velocity.y),
         vz: 0,
         hdg: cdeg(state.heading),
     }))
@@ -247,15 +260,12 @@ pub(crate) fn heartbeat(mavtype: MavType, autopilot: MavAutopilot, custom_mode: 
     })
 }
 
-/// Standard gravity, for the bank angle of a coordinated turn, m/s².
-const G: f64 = 9.806_65;
-
-/// `ATTITUDE` of an aircraft at `state` turning at `turn_rate` (rad/s) at
-/// `speed`: banked as a coordinated turn, level in pitch.
-pub(crate) fn attitude(time_boot_ms: u64, state: &State, speed: f64, turn_rate: f64) -> MavMessage {
+/// `ATTITUDE` of an aircraft at `state` banked at `roll` (rad) and turning
+/// at `turn_rate` (rad/s), level in pitch.
+pub(crate) fn attitude(time_boot_ms: u64, state: &State, roll: f64, turn_rate: f64) -> MavMessage {
     MavMessage::ATTITUDE(ATTITUDE_DATA {
         time_boot_ms: time_boot_ms as u32,
-        roll: (speed * turn_rate / G).atan() as f32,
+        roll: roll as f32,
         pitch: 0.0,
         yaw: wrap_angle(state.heading) as f32,
         rollspeed: 0.0,
