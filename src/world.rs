@@ -158,9 +158,10 @@ impl WorldSettings {
 /// Where the own heading came from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 pub enum HeadingSource {
-    /// `GLOBAL_POSITION_INT.hdg`.
+    /// `GLOBAL_POSITION_INT.hdg`, the nose (below the course speed).
     Reported,
-    /// The direction of the velocity.
+    /// The direction of the velocity: the course over ground, preferred
+    /// whenever the aircraft moves (a crabbing plane's nose is not).
     Velocity,
     /// `ATTITUDE.yaw`.
     Attitude,

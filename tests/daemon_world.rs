@@ -677,7 +677,7 @@ fn own_state_comes_only_from_the_configured_autopilot() {
     // Another system's position without its heartbeat is not traffic either.
     w.apply(&header((2, 1)), &gpi(1000, 100.0, 0.0, 8.0, 0.0, 0), 0);
     assert!(w.own().is_none());
-    w.apply(&header(AUTOPILOT), &gpi(1000, 0.0, 0.0, 8.0, 0.0, 9000), 0);
+    w.apply(&header(AUTOPILOT), &gpi(1000, 0.0, 0.0, 0.0, 8.0, 9000), 0);
     let own = w.own().unwrap();
     assert!(
         own.position.coords.norm() < 0.01,
@@ -697,6 +697,29 @@ fn own_state_comes_only_from_the_configured_autopilot() {
     assert_eq!(ap.custom_mode, 3);
     assert!(ap.armed);
     assert_eq!(w.flavour(), intentcas::config::Autopilot::ArdupilotCopter);
+}
+
+#[test]
+fn moving_the_course_over_ground_wins_over_the_nose() {
+    // A plane crabbing 20 deg into a crosswind: nose 70 deg, track 90 deg.
+    let mut w = world_with(|_| {});
+    w.apply(
+        &header(AUTOPILOT),
+        &gpi(1000, 0.0, 0.0, 0.0, 15.0, 7_000),
+        0,
+    );
+    let own = w.own().unwrap();
+    assert_eq!(own.heading_source, HeadingSource::Velocity);
+    assert!((own.heading - 90f64.to_radians()).abs() < 1e-9);
+    // Hovering, the nose is all there is.
+    w.apply(
+        &header(AUTOPILOT),
+        &gpi(1100, 0.0, 1.5, 0.0, 0.2, 7_000),
+        1000,
+    );
+    let own = w.own().unwrap();
+    assert_eq!(own.heading_source, HeadingSource::Reported);
+    assert!((own.heading - 70f64.to_radians()).abs() < 1e-6);
 }
 
 #[test]

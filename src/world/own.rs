@@ -162,10 +162,14 @@ impl World {
             .filter(|&(_, at)| t.abs_diff(at) <= ATTITUDE_MAX_AGE_MS)
             .map(|(yaw, _)| yaw);
         let previous = self.own.as_ref().map(|o| o.heading);
-        let (heading, heading_source) = if let Some(h) = reported {
-            (h, HeadingSource::Reported)
-        } else if speed >= MIN_COURSE_SPEED_MPS {
+        // The controller's model moves the aircraft along its heading, so
+        // what it needs is the course over ground: in wind a plane's nose
+        // (`hdg`, as ArduPlane reports it) points off its track by the crab
+        // angle. Moving, the velocity gives the course; hovering, the nose.
+        let (heading, heading_source) = if speed >= MIN_COURSE_SPEED_MPS {
             (velocity.y.atan2(velocity.x), HeadingSource::Velocity)
+        } else if let Some(h) = reported {
+            (h, HeadingSource::Reported)
         } else if let Some(yaw) = attitude {
             (yaw, HeadingSource::Attitude)
         } else if let Some(h) = previous {
