@@ -163,6 +163,8 @@ impl Engine {
             effects,
             &options.traffic_faults,
             options.traffic_generator.as_ref(),
+            options.traffic_model,
+            options.wind,
         )
         .map_err(|e| match e {
             TrafficError::Route(id, source) => SitlError::Route { id, source },

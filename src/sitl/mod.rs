@@ -4,18 +4,26 @@
 //! module; `intentcas demo` and the integration tests run it in-process.
 //!
 //! ```text
-//!  encounter ─► traffic (Dubins routes + seeded disturbance) ─► ADSB_VEHICLE, UTM_GLOBAL_POSITION,
+//!  encounter ─► traffic (Dubins routes + seeded disturbance + wind) ─► ADSB_VEHICLE, UTM_GLOBAL_POSITION,
 //!          │                                                    route intruders' HEARTBEAT/position/mission
 //!          └► autopilot (unicycle + lag; AUTO/GUIDED/LOITER/RTL) ─► HEARTBEAT, GLOBAL_POSITION_INT,
 //!                  ▲                                                ATTITUDE, MISSION_CURRENT, mission server
 //!                  └── setpoints, mode and mission commands, CAS_TICK ◄── daemon
 //! ```
 //!
+//! The traffic flies its routes by [`SitlOptions::traffic_model`]: the
+//! paper's open loop (default; bit for bit `intentcas simulate`'s in calm
+//! air, drift never corrected) or an autopilot's L1 path following
+//! (ArduPlane's law and defaults, `pathfollow`) that flies out the
+//! disturbance's drift and the wind ([`SitlOptions::wind`]), within its
+//! true turn-rate limit.
+//!
 //! The wire behaviour is `notes/contract.md` (system 1 / component 1, ADS-B
 //! as component 156, route intruders as systems 101 up); module by module:
 //! `autopilot` (the own aircraft), `guidance` (its path
 //! following), [`modes`] (mode numbers per flavour), `mission` (the mission
-//! protocol server), `traffic`, [`ground_station`] (a scripted pilot),
+//! protocol server), `traffic` (the intruders), `pathfollow` (their L1
+//! path following), [`wind`], [`ground_station`] (a scripted pilot),
 //! `clock` (simulated time, pacing, lockstep), `wire` (speaking as several
 //! components on one link), [`report`].
 //!
@@ -148,6 +156,7 @@ pub mod lossy;
 mod mission;
 pub mod modes;
 pub mod outage;
+mod pathfollow;
 pub mod report;
 mod traffic;
 pub mod wind;
@@ -270,8 +279,10 @@ pub enum TrafficModel {
     /// loop, plus the seeded disturbance; drift is never corrected.
     #[default]
     Paper,
-    /// An autopilot's path following (an L1 / NPFG kind of law): drift
-    /// and wind are corrected back onto the route, turns at the turn limit.
+    /// An autopilot's path following (ArduPlane's L1 law, `NAVL1_PERIOD`
+    /// 17 s and `NAVL1_DAMPING` 0.75, with a curvature feed-forward) along
+    /// the route's nominal Dubins path: the disturbance's drift and the
+    /// wind are flown out, turns within the true turn-rate limit.
     Autopilot,
 }
 

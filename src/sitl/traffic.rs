@@ -1,53 +1,100 @@
 //! The traffic of an encounter: each intruder's true flight and what it
 //! broadcasts about it.
 //!
-//! Flight: exactly as [`crate::sim`] flies it, so that a seed gives the same
-//! intruder paths here as in `intentcas simulate`: the open-loop Dubins
-//! turn-rate schedule through its route computed once from its start
-//! ([`crate::prediction::predict_turn_rates`]), plus a fresh disturbance
-//! `w ~ U[-d, d]` each control period, clamped to its turn bound, from a
-//! `ChaCha8Rng` per intruder seeded as the in-process simulation seeds it.
-//! Between control periods the state is the same Euler step taken part-way
-//! (a straight line), so positions at the period boundaries are bit for bit
-//! those of `intentcas simulate`.
+//! Flight, by [`TrafficModel`] (`SitlOptions::traffic_model`):
+//! - `Paper` (the default): exactly as [`crate::sim`] flies it, so that a
+//!   seed gives the same intruder paths here as in `intentcas simulate`:
+//!   the open-loop Dubins turn-rate schedule through its route computed once
+//!   from its start ([`crate::prediction::predict_turn_rates`]), plus a fresh
+//!   disturbance `w ~ U[-d, d]` each control period, clamped to its turn
+//!   bound, from a `ChaCha8Rng` per intruder seeded as the in-process
+//!   simulation seeds it. Between control periods the state is the same
+//!   Euler step taken part-way (a straight line), so positions at the period
+//!   boundaries are bit for bit those of `intentcas simulate` in calm air.
+//!   Drift is never corrected: the intruder wanders off its route.
+//! - `Autopilot`: it follows its route's nominal path (that same Dubins
+//!   schedule rolled out from its start: the path the daemon predicts for
+//!   it) with an L1 guidance law ([`super::pathfollow`]: ArduPlane's,
+//!   `NAVL1_PERIOD` 17 s, `NAVL1_DAMPING` 0.75, plus a curvature
+//!   feed-forward), every physics tick ([`TICK_MS`]). The law commands a
+//!   lateral acceleration from the ground velocity; it turns at `a / V`,
+//!   limited to its true turn-rate limit; the seeded disturbance of the
+//!   period (the same stream and draws as the paper's) is added to that
+//!   command within the same limit, so there is still uncertainty within
+//!   the declared bound, but the drift it causes is flown out. It keeps its
+//!   airspeed (the declared speed) and appears crabbed onto its start
+//!   heading. The Dubins path rather than straight legs between the
+//!   waypoints: the path is what the encounter declares (waypoint headings
+//!   included) and what the daemon predicts, so the model differs from the
+//!   prediction only by what real traffic adds (disturbance, wind, the
+//!   limit in wind), not by a different reading of the route.
+//!
+//! Wind (`SitlOptions::wind`, [`super::wind`]; the field is built from the
+//! spec and seed the own aircraft's is): ground velocity = air velocity +
+//! wind, in both models, sampled per tick. The paper's model flies through
+//! the air mass and drifts with it uncorrected; path following holds the
+//! ground track (it crabs). A Dubins arc is planned at the turn-rate limit,
+//! so downwind it needs more than the limit: in wind a path-following
+//! intruder is carried outside its turns by up to a few tens of metres
+//! (5 m/s at 12 m/s: about 17 m) and converges again after them.
 //!
 //! Broadcasts, every [`REPORT_PERIOD_MS`] of simulated time:
 //! - `ADSB_VEHICLE` from the own system's ADS-B receiver (component 156):
-//!   degE7, geometric altitude in mm (the origin's), heading in cdeg,
-//!   horizontal velocity in cm/s, valid-field flags as PX4 sets them. Report
+//!   degE7, geometric altitude in mm (the origin's), heading in cdeg (the
+//!   course over ground, as the message defines it), horizontal velocity
+//!   (the ground speed) in cm/s, valid-field flags as PX4 sets them. Report
 //!   loss, Gaussian position noise and latency ([`ReportEffects`]) apply here,
 //!   from their own seeded generator so that they never change the paths.
 //! - `UTM_GLOBAL_POSITION` for intent `next` and `route`, from the intruder's
 //!   own system id ([`crate::encounter::Encounter::intruder_system_id`],
 //!   component 1), with the next waypoint and the ICAO address in the first
-//!   three bytes of `uas_id`.
+//!   three bytes of `uas_id`; its velocity is the ground velocity.
 //! - For intent `route`, the intruder is a MAVLink system of its own:
-//!   `HEARTBEAT`, `GLOBAL_POSITION_INT` and `MISSION_CURRENT`, and it serves
-//!   its route as a mission.
+//!   `HEARTBEAT`, `GLOBAL_POSITION_INT` (ground velocity; `hdg` the heading
+//!   its nose points, the message's yaw) and `MISSION_CURRENT`, and it
+//!   serves its route as a mission.
+//!
+//! In calm air course and heading coincide and every field is as before.
 //!
 //! The "next waypoint" is the first route waypoint its nominal path has not
-//! passed yet, as [`crate::sim`] tells its controller.
+//! passed yet, as [`crate::sim`] tells its controller: by the nominal
+//! timing in the paper's model, by its progress along the path under path
+//! following (wind makes it early or late).
 //!
-//! Faults and generated traffic ([`super::faults`]): an intruder's true
-//! turn-rate limit may exceed the declared one (its paths are planned with
-//! the true one), it may pursue the own aircraft for a while or divert from
-//! its route, each still announcing its declared route; generated intruders
-//! appear on straight crossings ahead of the own aircraft and are retired
-//! when far away and opening, or after twice their time to closest approach
-//! plus two minutes. Every intruder has a serial (its place in the run's
-//! roster) that the report's per-intruder figures use.
+//! Faults and generated traffic ([`super::faults`]), in both models: an
+//! intruder's true turn-rate limit may exceed the declared one (its paths
+//! are planned, and flown, with the true one), it may pursue the own
+//! aircraft for a while or divert from its route, each still announcing its
+//! declared route; generated intruders appear on straight crossings ahead
+//! of the own aircraft and are retired when far away and opening, or after
+//! twice their time to closest approach plus two minutes. Every intruder
+//! has a serial (its place in the run's roster) that the report's
+//! per-intruder figures use. Under path following a diverting intruder
+//! follows its diversion's Dubins path (planned from where it is along its
+//! track); a pursuer steers onto a collision course reckoned in the air
+//! mass, from the own aircraft's ground velocity (its last two positions),
+//! and after the pursuit holds the ground track it had.
+//!
+//! Determinism: everything is a function of simulated time in whole ticks
+//! and the seed (the disturbance, the report effects, the generator and the
+//! gusts each from their own stream); nothing reads a clock.
 //!
 //! Limitation: the traffic is flat at the origin's altitude and flies at
-//! constant speed; only a pursuer reacts to the own aircraft.
+//! constant airspeed; only a pursuer reacts to the own aircraft; there is
+//! no roll dynamics (the turn rate changes at once).
 
 use std::collections::VecDeque;
 
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use super::TrafficModel;
+use super::clock::TICK_MS;
 use super::faults::{TrafficBehaviour, TrafficFault, TrafficGenerator};
 use super::mission::{MissionServer, deg_e7};
 use super::modes::{self, FlightMode};
+use super::pathfollow::{Follower, Path};
+use super::wind::{WindField, WindSpec};
 use super::wire::{self, Sender, cdeg, cm_s};
 use crate::config::Autopilot as Flavour;
 use crate::encounter::{Encounter, FIRST_INTRUDER_SYSTEM_ID, IntentKind};
@@ -95,46 +142,112 @@ pub(crate) struct Intruder {
     /// Its index in the run's roster (and the report's `per_intruder`).
     pub serial: usize,
     intent: IntentKind,
+    /// Its airspeed (the declared speed), m/s.
     speed: f64,
     /// The true turn-rate limit (the declared one times the fault's factor).
     u_max: f64,
     disturbance: f64,
     behaviour: TrafficBehaviour,
-    /// Turn rates from step `schedule_from` on.
+    /// Turn rates from step `schedule_from` on (the paper's model flies
+    /// them; the autopilot's follows the path they give).
     schedule: Vec<f64>,
     schedule_from: u64,
     diverted: bool,
-    /// Route waypoints and when the nominal path passes each, ms.
-    route: Vec<(State, u64)>,
+    /// Route waypoints, when the nominal path passes each (ms) and at
+    /// which of its steps.
+    route: Vec<(State, u64, usize)>,
     /// Simulated time of its step 0, ms.
     born_ms: u64,
     /// Generated traffic only: retired when far and opening, or at this time.
     retire: Option<(f64, u64)>,
     k: u64,
+    /// The paper's model: its state at step `k` relative to the air mass
+    /// (its position plus the air mass's drift since its birth is where it
+    /// is), and its turn rate over step `k`.
     state_k: State,
     u_k: f64,
+    pilot: Pilot,
     rng: ChaCha8Rng,
     pub server: Option<MissionServer>,
 }
 
+/// How an intruder flies ([`TrafficModel`]).
+enum Pilot {
+    /// Open loop; the air mass had drifted this far when it was born.
+    Paper { drift_from: Vector },
+    /// Path following.
+    Autopilot(Box<Autopiloted>),
+}
+
+/// An intruder under path following.
+struct Autopiloted {
+    /// Its true state at the traffic's clock (heading: where the nose points).
+    state: State,
+    follower: Follower,
+    leg: Leg,
+    /// The disturbance drawn for the current control period, rad/s.
+    w: f64,
+    /// Route waypoints passed, by its progress along the route's path.
+    passed: usize,
+}
+
+/// What a path-following intruder is doing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Leg {
+    /// Following its route's nominal path.
+    Route,
+    /// Following its diversion's path.
+    Diverted,
+    /// Steering onto a collision course (no path).
+    Pursuing,
+    /// Holding the ground track it had when the pursuit ended.
+    StraightOn,
+}
+
+/// `s` moved by `offset`; `s` itself when there is no offset, so that calm
+/// air changes no bit.
+fn shifted(s: State, offset: Vector) -> State {
+    if offset == Vector::zeros() {
+        s
+    } else {
+        State::new(s.x + offset.x, s.y + offset.y, s.heading)
+    }
+}
+
+/// The heading whose air velocity at `speed` plus `wind` lies along
+/// `course` (the crab angle an autopilot holds on a track in wind).
+fn crab(course: f64, speed: f64, wind: Vector) -> f64 {
+    if wind == Vector::zeros() || speed <= 0.0 {
+        return course;
+    }
+    let (sin, cos) = course.sin_cos();
+    let across = wind.dot(&Vector::new(-sin, cos));
+    course - (across / speed).clamp(-1.0, 1.0).asin()
+}
+
 impl Intruder {
     /// The turn rate of step `k`, from what it is meant to do and, when it
-    /// pursues, where the own aircraft is now.
-    fn draw_turn_rate(&mut self, own: &State, own_speed: f64, dt: f64, total_steps: usize) {
+    /// pursues, where the own aircraft is now; `offset` is the air mass's
+    /// drift since its birth (the paper's model flies relative to it).
+    fn draw_turn_rate(
+        &mut self,
+        own: &State,
+        own_speed: f64,
+        dt: f64,
+        total_steps: usize,
+        offset: Vector,
+    ) {
         // Drawn whatever happens next, so a behaviour never shifts the
         // disturbance of the steps after it.
-        let w = if self.disturbance > 0.0 {
-            self.rng.random_range(-self.disturbance..=self.disturbance)
-        } else {
-            0.0
-        };
+        let w = self.draw_disturbance();
+        let here = shifted(self.state_k, offset);
         let t_s = (self.born_ms as f64 / 1000.0) + self.k as f64 * dt;
         match self.behaviour {
             TrafficBehaviour::Pursue { from_s, for_s } if t_s >= from_s => {
                 self.u_k = if t_s < from_s + for_s {
-                    let aim = intercept(&self.state_k, self.speed, own, own_speed);
-                    let to_own = bearing(self.state_k.position(), aim);
-                    (wrap_angle(to_own - self.state_k.heading) / dt).clamp(-self.u_max, self.u_max)
+                    let aim = intercept(&here, self.speed, own, own_speed);
+                    let to_own = bearing(here.position(), aim);
+                    (wrap_angle(to_own - here.heading) / dt).clamp(-self.u_max, self.u_max)
                 } else {
                     w.clamp(-self.u_max, self.u_max)
                 };
@@ -145,7 +258,7 @@ impl Intruder {
                 let left =
                     total_steps.saturating_sub(usize::try_from(self.k).unwrap_or(usize::MAX));
                 self.schedule = predict_turn_rates(
-                    self.state_k,
+                    here,
                     self.speed,
                     self.u_max,
                     &Intent::Next(to),
@@ -167,9 +280,126 @@ impl Intruder {
         self.u_k = (d + w).clamp(-self.u_max, self.u_max);
     }
 
-    /// Index of the first route waypoint not yet passed at `t`.
+    /// This control period's disturbance, from its own stream.
+    fn draw_disturbance(&mut self) -> f64 {
+        if self.disturbance > 0.0 {
+            self.rng.random_range(-self.disturbance..=self.disturbance)
+        } else {
+            0.0
+        }
+    }
+
+    /// The start of control period `k` under path following: the
+    /// disturbance of the period, and whether a fault changes what it
+    /// follows (`wind` is the wind now).
+    fn autopilot_period(&mut self, dt: f64, total_steps: usize, wind: Vector) {
+        let w = self.draw_disturbance();
+        let t_s = (self.born_ms as f64 / 1000.0) + self.k as f64 * dt;
+        let (speed, u_max, k) = (self.speed, self.u_max, self.k);
+        let behaviour = self.behaviour;
+        let Pilot::Autopilot(ap) = &mut self.pilot else {
+            return;
+        };
+        ap.w = w;
+        let here = ap.state;
+        let v = here.direction() * speed + wind;
+        let course = if v.norm() > 0.0 {
+            v.y.atan2(v.x)
+        } else {
+            here.heading
+        };
+        match behaviour {
+            TrafficBehaviour::Pursue { from_s, for_s } if t_s >= from_s => {
+                if t_s < from_s + for_s {
+                    ap.leg = Leg::Pursuing;
+                } else if ap.leg != Leg::StraightOn {
+                    // As the paper's pursuer flies straight on after, but
+                    // holding that ground track in the wind.
+                    ap.leg = Leg::StraightOn;
+                    ap.follower = Follower::new(Path::ray(here.position(), course));
+                }
+            }
+            TrafficBehaviour::Divert { from_s, to } if !self.diverted && t_s >= from_s => {
+                self.diverted = true;
+                // Planned over the ground from where it is, along its
+                // track, with its true limit, as the paper's model plans it.
+                let left = total_steps.saturating_sub(usize::try_from(k).unwrap_or(usize::MAX));
+                let from = State::new(here.x, here.y, course);
+                let rates =
+                    predict_turn_rates(from, speed, u_max, &Intent::Next(to), dt, left.max(1))
+                        .unwrap_or_default();
+                let mut path = Vec::with_capacity(rates.len() + 1);
+                model::rollout_turn_rates(from, speed, &rates, dt, &mut path);
+                ap.follower = Follower::new(Path::through(&path));
+                ap.leg = Leg::Diverted;
+            }
+            _ => {}
+        }
+    }
+
+    /// Flies one tick of `h` seconds under path following in `wind`,
+    /// pursuers steering on `own` moving at `own_velocity` over the
+    /// ground; `dt` is the control period.
+    fn autopilot_tick(&mut self, h: f64, wind: Vector, own: &State, own_velocity: Vector, dt: f64) {
+        let (speed, u_max) = (self.speed, self.u_max);
+        let Pilot::Autopilot(ap) = &mut self.pilot else {
+            return;
+        };
+        let s = ap.state;
+        let v = s.direction() * speed + wind;
+        let u = if ap.leg == Leg::Pursuing {
+            // The paper's pursuit law, on a collision course reckoned in
+            // the air mass (where it flies at its airspeed in any
+            // direction and the own aircraft moves at its ground velocity
+            // less the wind): turn to it within a control period.
+            let aim = intercept_moving(s.position(), speed, own.position(), own_velocity - wind);
+            (wrap_angle(bearing(s.position(), aim) - s.heading) / dt).clamp(-u_max, u_max)
+        } else {
+            let a = ap.follower.lateral_acceleration(s.position(), v, s.heading);
+            // A coordinated turn at the bank `atan(a / g)` turns at `a / V`;
+            // the limit is the bank's (its turn-rate limit), and the
+            // disturbance perturbs what it commands within the same limit.
+            let commanded = if speed > 0.0 {
+                (a / speed).clamp(-u_max, u_max)
+            } else {
+                0.0
+            };
+            (commanded + ap.w).clamp(-u_max, u_max)
+        };
+        // The heading at mid-tick: the arc's chord, to second order.
+        let mid = s.heading + 0.5 * u * h;
+        let (sin, cos) = mid.sin_cos();
+        let next = State::new(
+            s.x + (speed * cos + wind.x) * h,
+            s.y + (speed * sin + wind.y) * h,
+            wrap_angle(s.heading + u * h),
+        );
+        if next.is_finite() {
+            ap.state = next;
+        }
+        if ap.leg == Leg::Route {
+            let seg = ap.follower.segment();
+            ap.passed = self
+                .route
+                .iter()
+                .take_while(|(_, _, step)| *step <= seg)
+                .count()
+                .max(ap.passed);
+        }
+    }
+
+    /// Index of the first route waypoint not yet passed at `t`: by the
+    /// nominal path's timing in the paper's model; by its progress along
+    /// the path under path following (wind makes it early or late), and
+    /// once it has left its route (while still announcing it), by the
+    /// timing again, never going back.
     fn next_index(&self, t: u64) -> usize {
-        self.route.iter().take_while(|(_, at)| *at <= t).count()
+        let by_time = self.route.iter().take_while(|(_, at, _)| *at <= t).count();
+        match &self.pilot {
+            Pilot::Paper { .. } => by_time,
+            Pilot::Autopilot(ap) if ap.leg == Leg::Route => ap.passed,
+            Pilot::Autopilot(ap) => ap.passed.max(by_time),
+        }
     }
 
     /// Simulated time of its current step, ms.
@@ -177,10 +407,31 @@ impl Intruder {
         self.born_ms + self.k * step_ms
     }
 
-    /// Its state at `t`, within its current step.
-    fn state_at(&self, t: u64, step_ms: u64) -> State {
-        let into = t.saturating_sub(self.step_ms(step_ms)) as f64 / 1000.0;
-        model::step(self.state_k, Input::new(self.speed, self.u_k), into)
+    /// Its true state at `t`, the traffic's clock being at `clock_ms` with
+    /// the air mass drifted by `drift` and blowing `wind`.
+    fn state_at(&self, t: u64, step_ms: u64, clock_ms: u64, drift: Vector, wind: Vector) -> State {
+        let beyond = t.saturating_sub(clock_ms) as f64 / 1000.0;
+        match &self.pilot {
+            Pilot::Paper { drift_from } => {
+                let into = t.saturating_sub(self.step_ms(step_ms)) as f64 / 1000.0;
+                let air = model::step(self.state_k, Input::new(self.speed, self.u_k), into);
+                let offset = if beyond > 0.0 {
+                    drift + wind * beyond - drift_from
+                } else {
+                    drift - drift_from
+                };
+                shifted(air, offset)
+            }
+            Pilot::Autopilot(ap) if beyond > 0.0 => {
+                let v = ap.state.direction() * self.speed + wind;
+                State::new(
+                    ap.state.x + v.x * beyond,
+                    ap.state.y + v.y * beyond,
+                    ap.state.heading,
+                )
+            }
+            Pilot::Autopilot(ap) => ap.state,
+        }
     }
 }
 
@@ -222,6 +473,16 @@ pub(crate) struct Traffic {
     effects_rng: ChaCha8Rng,
     delayed: VecDeque<(u64, MavMessage)>,
     generator: Option<Generator>,
+    model: TrafficModel,
+    wind: WindField,
+    /// The time the traffic has been flown to in whole ticks, ms.
+    clock_ms: u64,
+    /// How far the air mass has moved since time 0 by `clock_ms`, m.
+    drift: Vector,
+    /// The wind at the latest advance, m/s.
+    wind_now: Vector,
+    /// The own aircraft's position at the latest advance and its time.
+    own_last: Option<(u64, Point)>,
 }
 
 /// The state of the traffic generator.
@@ -246,7 +507,9 @@ impl Traffic {
     /// The traffic of `encounter`, stepped every `step_ms` as the in-process
     /// simulation steps it with `seed`. `epoch_us` is the Unix time of
     /// simulated time 0 (UTM reports carry UTC). `faults` change what some
-    /// intruders fly; `generator` adds traffic over time.
+    /// intruders fly; `generator` adds traffic over time; `model` is how
+    /// they fly their routes, in `wind` (the field the own aircraft gets
+    /// from the same spec and seed).
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         encounter: &Encounter,
@@ -259,6 +522,8 @@ impl Traffic {
         effects: ReportEffects,
         faults: &[TrafficFault],
         generator: Option<&TrafficGenerator>,
+        model: TrafficModel,
+        wind: WindSpec,
     ) -> Result<Self, TrafficError> {
         if let Some(f) = faults
             .iter()
@@ -284,7 +549,14 @@ impl Traffic {
             effects_rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_AD5B_0000_0001),
             delayed: VecDeque::new(),
             generator: None,
+            model,
+            wind: WindField::new(wind, seed, TICK_MS),
+            clock_ms: 0,
+            drift: Vector::zeros(),
+            wind_now: Vector::zeros(),
+            own_last: None,
         };
+        traffic.wind_now = traffic.wind.at(0);
         for (i, spec) in encounter.intruders.iter().enumerate() {
             let lim = spec.limits();
             let flight = Flight {
@@ -342,10 +614,27 @@ impl Traffic {
         let (schedule, path) =
             crate::sim::route_schedule(f.start, f.speed, u_max, &f.targets, dt, f.steps)
                 .map_err(|e| TrafficError::Route(f.id.clone(), e))?;
-        let route = route_times(&path, &f.targets, self.step_ms)
-            .into_iter()
-            .map(|(wp, at)| (wp, at + f.born_ms))
+        let route: Vec<(State, u64, usize)> = crate::sim::route_steps(&path, &f.targets)
+            .map(|(wp, i)| (wp, i as u64 * self.step_ms + f.born_ms, i))
             .collect();
+        let pilot = match self.model {
+            TrafficModel::Paper => Pilot::Paper {
+                drift_from: self.drift,
+            },
+            // Already established on its track when it appears: crabbed
+            // into the wind so that its ground track is its heading.
+            TrafficModel::Autopilot => Pilot::Autopilot(Box::new(Autopiloted {
+                state: State::new(
+                    f.start.x,
+                    f.start.y,
+                    crab(f.start.heading, f.speed, self.wind_now),
+                ),
+                follower: Follower::new(Path::through(&path)),
+                leg: Leg::Route,
+                w: 0.0,
+                passed: 0,
+            })),
+        };
         let server = match f.intent {
             IntentKind::Route => Some(
                 MissionServer::new(self.flavour, &self.frame, f.start.position(), &f.route)
@@ -374,30 +663,72 @@ impl Traffic {
             k: 0,
             state_k: f.start,
             u_k: 0.0,
+            pilot,
             rng: ChaCha8Rng::seed_from_u64(f.seed),
             server,
         };
-        intruder.draw_turn_rate(own, own_speed, dt, self.total_steps);
+        match intruder.pilot {
+            Pilot::Paper { .. } => {
+                intruder.draw_turn_rate(own, own_speed, dt, self.total_steps, Vector::zeros());
+            }
+            Pilot::Autopilot(_) => intruder.autopilot_period(dt, self.total_steps, self.wind_now),
+        }
         self.intruders.push(intruder);
         Ok(())
     }
 
-    /// Steps every intruder through the control periods that end by `t`,
-    /// pursuers steering on `own` (the own aircraft at `t`, flying at
-    /// `own_speed`); then retires and spawns generated traffic.
+    /// Flies every intruder to `t`, pursuers steering on `own` (the own
+    /// aircraft at `t`, flying at `own_speed`); then retires and spawns
+    /// generated traffic. The wind is taken tick by tick: the paper's model
+    /// steps its control periods through the air mass, which drifts under
+    /// it; path following flies each tick.
     pub fn advance_to(&mut self, t: u64, own: &State, own_speed: f64) {
         let dt = self.step_ms as f64 / 1000.0;
         let total = self.total_steps;
-        for i in &mut self.intruders {
-            while i.step_ms(self.step_ms) + self.step_ms <= t {
-                i.state_k = model::step(i.state_k, Input::new(i.speed, i.u_k), dt);
-                i.k += 1;
-                i.draw_turn_rate(own, own_speed, dt, total);
+        let step_ms = self.step_ms;
+        let h = TICK_MS as f64 / 1000.0;
+        let own_velocity = self.own_velocity(t, own, own_speed);
+        while self.clock_ms + TICK_MS <= t {
+            let wind = self.wind.at(self.clock_ms);
+            let next = self.clock_ms + TICK_MS;
+            let drift = if wind == Vector::zeros() {
+                self.drift
+            } else {
+                self.drift + wind * h
+            };
+            for i in &mut self.intruders {
+                match &i.pilot {
+                    Pilot::Paper { drift_from } => {
+                        let drift_from = *drift_from;
+                        while i.step_ms(step_ms) + step_ms <= next {
+                            i.state_k = model::step(i.state_k, Input::new(i.speed, i.u_k), dt);
+                            i.k += 1;
+                            i.draw_turn_rate(own, own_speed, dt, total, drift - drift_from);
+                        }
+                    }
+                    Pilot::Autopilot(_) => {
+                        // Born at `next` or later: nothing to fly yet.
+                        if i.born_ms <= self.clock_ms {
+                            i.autopilot_tick(h, wind, own, own_velocity, dt);
+                        }
+                        while i.step_ms(step_ms) + step_ms <= next {
+                            i.k += 1;
+                            i.autopilot_period(dt, total, wind);
+                        }
+                    }
+                }
             }
+            self.drift = drift;
+            self.clock_ms = next;
         }
+        self.wind_now = self.wind.at(t.max(self.clock_ms));
+        let (clock, drift, wind) = (self.clock_ms, self.drift, self.wind_now);
         self.states.clear();
-        self.states
-            .extend(self.intruders.iter().map(|i| i.state_at(t, self.step_ms)));
+        self.states.extend(
+            self.intruders
+                .iter()
+                .map(|i| i.state_at(t, step_ms, clock, drift, wind)),
+        );
         if self.generator.is_some() {
             self.retire(t, own, own_speed);
             self.spawn_due(t, own, own_speed);
@@ -405,9 +736,43 @@ impl Traffic {
             self.states.extend(
                 self.intruders[known..]
                     .iter()
-                    .map(|i| i.state_at(t, self.step_ms)),
+                    .map(|i| i.state_at(t, step_ms, clock, drift, wind)),
             );
         }
+    }
+
+    /// The own aircraft's ground velocity at `t`: from its positions at
+    /// this advance and the one before (whatever wind it flies in), else
+    /// along its heading at `own_speed`.
+    fn own_velocity(&mut self, t: u64, own: &State, own_speed: f64) -> Vector {
+        let along = own.direction() * own_speed;
+        let v = match self.own_last {
+            Some((at, p)) if t > at => (own.position() - p) / ((t - at) as f64 / 1000.0),
+            _ => along,
+        };
+        self.own_last = Some((t, own.position()));
+        if v.x.is_finite() && v.y.is_finite() {
+            v
+        } else {
+            along
+        }
+    }
+
+    /// Ground course (rad), ground speed (m/s) and ground velocity of an
+    /// intruder in state `s` flying at airspeed `speed`: its air velocity
+    /// plus the wind (exactly its air velocity in calm air).
+    fn ground(&self, s: &State, speed: f64) -> (f64, f64, Vector) {
+        let air = s.direction() * speed;
+        if self.wind_now == Vector::zeros() {
+            return (s.heading, speed, air);
+        }
+        let v = air + self.wind_now;
+        let course = if v.norm() > 0.0 {
+            v.y.atan2(v.x)
+        } else {
+            s.heading
+        };
+        (course, v.norm(), v)
     }
 
     /// Generated intruders far away and opening, or past their time, leave.
@@ -417,7 +782,8 @@ impl Traffic {
         for (i, s) in self.intruders.iter().zip(&self.states) {
             let gone = i.retire.is_some_and(|(beyond, until)| {
                 let rel = s.position() - own.position();
-                let closing = (s.direction() * i.speed - own_velocity).dot(&rel) < 0.0;
+                let (_, _, v) = self.ground(s, i.speed);
+                let closing = (v - own_velocity).dot(&rel) < 0.0;
                 t >= until || (rel.norm() > beyond && !closing)
             });
             keep.push(!gone);
@@ -611,7 +977,16 @@ impl Traffic {
             let me = (i.system_id, 1);
             if let Some(server) = &i.server {
                 out.push((me, self.intruder_heartbeat()));
-                if let Some(m) = wire::global_position(&self.frame, t, s, i.speed) {
+                if let Some(mut m) = wire::global_position(&self.frame, t, s, i.speed) {
+                    // Its velocity over the ground; `hdg` stays where the
+                    // nose points, as the message defines it.
+                    if let MavMessage::GLOBAL_POSITION_INT(g) = &mut m
+                        && self.wind_now != Vector::zeros()
+                    {
+                        let (_, _, v) = self.ground(s, i.speed);
+                        g.vx = cm_s(v.x);
+                        g.vy = cm_s(v.y);
+                    }
                     out.push((me, m));
                 }
                 let done = i.next_index(t) >= i.route.len();
@@ -643,13 +1018,18 @@ impl Traffic {
                 continue;
             };
             let tslc = (self.effects.latency_ms as f64 / 1000.0).round().min(255.0) as u8;
+            // ADS-B's heading is the course over ground and its velocity the
+            // ground speed (as the message defines them).
+            let (course, ground_speed, _) = self.ground(s, i.speed);
             let m = MavMessage::ADSB_VEHICLE(ADSB_VEHICLE_DATA {
                 ICAO_address: i.icao,
                 lat: deg_e7(g.lat_deg),
                 lon: deg_e7(g.lon_deg),
                 altitude: alt_mm,
-                heading: cdeg(s.heading),
-                hor_velocity: (i.speed * 100.0).round().clamp(0.0, f64::from(u16::MAX)) as u16,
+                heading: cdeg(course),
+                hor_velocity: (ground_speed * 100.0)
+                    .round()
+                    .clamp(0.0, f64::from(u16::MAX)) as u16,
                 ver_velocity: 0,
                 flags: AdsbFlags::ADSB_FLAGS_VALID_COORDS
                     | AdsbFlags::ADSB_FLAGS_VALID_ALTITUDE
@@ -674,10 +1054,12 @@ impl Traffic {
 
     fn utm(&self, i: &Intruder, s: &State, t: u64, alt_mm: i32) -> Option<MavMessage> {
         let g = self.frame.from_local(s.position()).ok()?;
+        // Ground velocity, as the message's "ground speed" fields.
+        let (_, _, v) = self.ground(s, i.speed);
         let next = i
             .route
             .get(i.next_index(t))
-            .and_then(|(wp, _)| self.frame.from_local(wp.position()).ok());
+            .and_then(|(wp, _, _)| self.frame.from_local(wp.position()).ok());
         let mut uas_id = [0u8; 18];
         uas_id[..3].copy_from_slice(&i.icao.to_be_bytes()[1..]);
         let mut flags = UtmDataAvailFlags::UTM_DATA_AVAIL_FLAGS_TIME_VALID
@@ -699,8 +1081,8 @@ impl Traffic {
             next_lat: next.map_or(0, |n| deg_e7(n.lat_deg)),
             next_lon: next.map_or(0, |n| deg_e7(n.lon_deg)),
             next_alt: if next.is_some() { alt_mm } else { 0 },
-            vx: cm_s(i.speed * s.heading.cos()),
-            vy: cm_s(i.speed * s.heading.sin()),
+            vx: cm_s(v.x),
+            vy: cm_s(v.y),
             vz: 0,
             h_acc: 1_000,
             v_acc: 1_000,
@@ -717,8 +1099,17 @@ impl Traffic {
 /// straight at `target_speed` soonest (a collision course); the target's
 /// position when there is no such point.
 fn intercept(from: &State, speed: f64, target: &State, target_speed: f64) -> Point {
-    let r = target.position() - from.position();
-    let v = target.direction() * target_speed;
+    intercept_moving(
+        from.position(),
+        speed,
+        target.position(),
+        target.direction() * target_speed,
+    )
+}
+
+/// [`intercept`] of a target at `target` moving at velocity `v`.
+fn intercept_moving(from: Point, speed: f64, target: Point, v: Vector) -> Point {
+    let r = target - from;
     // |r + v t| = speed t, a quadratic in t.
     let a = v.dot(&v) - speed * speed;
     let b = 2.0 * r.dot(&v);
@@ -738,8 +1129,8 @@ fn intercept(from: &State, speed: f64, target: &State, target_speed: f64) -> Poi
             .filter(|t| t.is_finite())
     };
     match t {
-        Some(t) => target.position() + v * t,
-        None => target.position(),
+        Some(t) => target + v * t,
+        None => target,
     }
 }
 
@@ -753,17 +1144,280 @@ fn gaussian_pair(rng: &mut ChaCha8Rng, sigma: f64) -> (f64, f64) {
     (r * theta.cos(), r * theta.sin())
 }
 
-/// When the nominal path passes each route target (its closest approach, in
-/// order along the path), ms; as [`crate::sim`] times them.
-fn route_times(path: &[State], route: &[State], step_ms: u64) -> Vec<(State, u64)> {
-    crate::sim::route_steps(path, route)
-        .map(|(wp, i)| (wp, i as u64 * step_ms))
-        .collect()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::{ControllerConfig, Variant};
+    use crate::sim::{SimOptions, Simulation};
+
+    /// Straight north for 20 km at 20 m/s (turn limit 5 deg/s), no
+    /// disturbance unless asked; the own aircraft far away.
+    fn straight(disturbance_dps: f64) -> String {
+        format!(
+            r#"
+name = "t"
+duration_s = 600.0
+[ownship]
+start = {{ x = -50000.0, y = -50000.0, heading_deg = 0.0 }}
+mission = [ {{ x = -20000.0, y = -50000.0 }} ]
+[[intruder]]
+id = "a"
+start = {{ x = 0.0, y = 0.0, heading_deg = 0.0 }}
+speed_mps = 20.0
+turn_rate_max_dps = 5.0
+route = [ {{ x = 20000.0, y = 0.0 }} ]
+intent = "route"
+disturbance_dps = {disturbance_dps}
+"#
+        )
+    }
+
+    /// A route with a right and a left turn, 15 m/s, the default
+    /// disturbance.
+    const TURNS: &str = r#"
+name = "t"
+duration_s = 400.0
+[ownship]
+start = { x = -50000.0, y = -50000.0, heading_deg = 0.0 }
+mission = [ { x = -20000.0, y = -50000.0 } ]
+[[intruder]]
+id = "b"
+start = { x = 0.0, y = 0.0, heading_deg = 0.0 }
+speed_mps = 15.0
+turn_rate_max_dps = 6.0
+route = [ { x = 1500.0, y = 0.0 }, { x = 1500.0, y = 1500.0 }, { x = 3000.0, y = 1500.0 } ]
+intent = "route"
+disturbance_dps = 1.0
+"#;
+
+    const OWN: State = State::new(-50_000.0, -50_000.0, 0.0);
+
+    fn traffic(toml: &str, model: TrafficModel, wind: WindSpec, seed: u64) -> (Encounter, Traffic) {
+        let e = Encounter::from_toml_str(toml, "t").unwrap();
+        let frame = e.local_frame().unwrap();
+        let Ok(t) = Traffic::new(
+            &e,
+            frame,
+            Flavour::default(),
+            1,
+            1_000,
+            seed,
+            0,
+            ReportEffects::default(),
+            &[],
+            None,
+            model,
+            wind,
+        ) else {
+            panic!("no traffic");
+        };
+        (e, t)
+    }
+
+    /// Every intruder's true state at every tick to `until_ms`.
+    fn fly(t: &mut Traffic, until_ms: u64) -> Vec<Vec<State>> {
+        (0..=until_ms / TICK_MS)
+            .map(|k| {
+                t.advance_to(k * TICK_MS, &OWN, 0.0);
+                t.states().to_vec()
+            })
+            .collect()
+    }
+
+    /// The intruder's nominal path: its Dubins schedule through its route
+    /// from its start, through the paper's dynamics.
+    fn nominal(e: &Encounter, i: usize) -> Vec<State> {
+        let spec = &e.intruders[i];
+        let steps = e.duration_s as usize;
+        let (_, path) = crate::sim::route_schedule(
+            spec.start_state(),
+            spec.speed_mps,
+            spec.limits().turn_rate_max,
+            &spec.route_targets(),
+            1.0,
+            steps,
+        )
+        .unwrap();
+        path
+    }
+
+    /// Distance from `p` to the polyline `path` (straight on beyond its end).
+    fn off_path(path: &[State], p: Point) -> f64 {
+        let mut best = f64::INFINITY;
+        for (k, w) in path.windows(2).enumerate() {
+            let (a, b) = (w[0].position(), w[1].position());
+            let d = b - a;
+            let len2 = d.dot(&d);
+            if len2 == 0.0 {
+                continue;
+            }
+            let hi = if k + 2 == path.len() {
+                f64::INFINITY
+            } else {
+                1.0
+            };
+            let f = ((p - a).dot(&d) / len2).clamp(0.0, hi);
+            best = best.min((p - (a + d * f)).norm());
+        }
+        best
+    }
+
+    fn turn_rates(track: &[State]) -> impl Iterator<Item = f64> + '_ {
+        let h = TICK_MS as f64 / 1000.0;
+        track
+            .windows(2)
+            .map(move |w| wrap_angle(w[1].heading - w[0].heading).abs() / h)
+    }
+
+    fn displace(t: &mut Traffic, east_m: f64) {
+        let Pilot::Autopilot(ap) = &mut t.intruders[0].pilot else {
+            panic!("not path following");
+        };
+        ap.state.y += east_m;
+    }
+
+    #[test]
+    fn a_displaced_autopilot_intruder_converges_without_overshoot() {
+        // At 20 m/s a 5 deg/s limit (a 10 deg bank) cannot unwind the 45 deg
+        // capture in time and overshoots by under a tenth of the offset; a
+        // 10 deg/s one (20 deg) stays within ArduPlane's linear figure for
+        // damping 0.75, e^(-pi 0.75 / sqrt(1 - 0.75^2)) = 2.8 %.
+        for (limit_dps, bound_m) in [(5.0_f64, 20.0), (10.0, 6.0)] {
+            let toml = straight(0.0).replace(
+                "turn_rate_max_dps = 5.0",
+                &format!("turn_rate_max_dps = {limit_dps}"),
+            );
+            let (_, mut t) = traffic(&toml, TrafficModel::Autopilot, WindSpec::CALM, 1);
+            displace(&mut t, 200.0);
+            let track: Vec<State> = fly(&mut t, 200_000).into_iter().map(|s| s[0]).collect();
+            // The path runs north along y = 0: the cross-track error is y.
+            let settled_at = track
+                .iter()
+                .rposition(|s| s.y.abs() > 2.0)
+                .map_or(0.0, |k| (k + 1) as f64 * TICK_MS as f64 / 1000.0);
+            let overshoot = track.iter().map(|s| -s.y).fold(0.0, f64::max);
+            eprintln!(
+                "{limit_dps} deg/s: within 2 m after {settled_at} s; overshoot {overshoot:.2} m"
+            );
+            // Captured at 45 deg (about 14 s for 200 m at 20 m/s), then
+            // settled at the L1 loop's pace: within two of its periods.
+            assert!(
+                settled_at < 2.0 * crate::sitl::pathfollow::L1_PERIOD_S,
+                "{settled_at} s"
+            );
+            assert!(overshoot < bound_m, "overshoot {overshoot} m");
+            let u_max = limit_dps.to_radians();
+            assert!(turn_rates(&track).all(|u| u <= u_max + 1e-9));
+        }
+    }
+
+    #[test]
+    fn path_following_never_exceeds_the_true_turn_rate_limit() {
+        let gusty: WindSpec = "8@300+2".parse().unwrap();
+        for (wind, offset) in [(WindSpec::CALM, -300.0), (gusty, 250.0)] {
+            let (e, mut t) = traffic(TURNS, TrafficModel::Autopilot, wind, 3);
+            displace(&mut t, offset);
+            let track: Vec<State> = fly(&mut t, 400_000).into_iter().map(|s| s[0]).collect();
+            let u_max = e.intruders[0].limits().turn_rate_max;
+            let top = turn_rates(&track).fold(0.0, f64::max);
+            assert!(top <= u_max + 1e-9, "{top} > {u_max}");
+            assert!(track.iter().all(State::is_finite));
+        }
+    }
+
+    #[test]
+    fn a_10_m_s_crosswind_is_flown_out_and_the_paper_model_drifts() {
+        // From the west, across a northbound route, with gusts.
+        let wind: WindSpec = "10@270+1".parse().unwrap();
+        let (e, mut ap) = traffic(&straight(0.5), TrafficModel::Autopilot, wind, 5);
+        let (_, mut paper) = traffic(&straight(0.5), TrafficModel::Paper, wind, 5);
+        let path = nominal(&e, 0);
+        let worst = |t: &mut Traffic| {
+            fly(t, 300_000)
+                .iter()
+                .map(|s| off_path(&path, s[0].position()))
+                .fold(0.0, f64::max)
+        };
+        let (held, drifted) = (worst(&mut ap), worst(&mut paper));
+        eprintln!("crosswind 10 m/s: autopilot {held:.2} m, paper {drifted:.0} m");
+        assert!(held < 5.0, "autopilot {held} m off its route");
+        // 10 m/s for 300 s, less what the disturbance turned it.
+        assert!(drifted > 2_000.0, "paper {drifted} m");
+    }
+
+    #[test]
+    fn the_paper_model_in_calm_air_is_the_in_process_simulation_bit_for_bit() {
+        let seed = 11;
+        let (e, mut t) = traffic(TURNS, TrafficModel::Paper, WindSpec::CALM, seed);
+        let mut sim = Simulation::new(
+            &e,
+            &ControllerConfig::default(),
+            &SimOptions {
+                variant: Variant::None,
+                seed,
+                ..SimOptions::default()
+            },
+        )
+        .unwrap();
+        for k in 0..300u64 {
+            t.advance_to(k * 1_000, &OWN, 0.0);
+            let truth: Vec<State> = sim.observations().iter().map(|o| o.state).collect();
+            assert_eq!(t.states(), &truth[..], "step {k}");
+            assert!(sim.advance(), "the simulation ended at {k} s");
+        }
+    }
+
+    #[test]
+    fn the_paper_model_drifts_with_a_steady_wind_uncorrected() {
+        let wind: WindSpec = "6@45".parse().unwrap();
+        let (_, mut calm) = traffic(TURNS, TrafficModel::Paper, WindSpec::CALM, 2);
+        let (_, mut windy) = traffic(TURNS, TrafficModel::Paper, wind, 2);
+        let (a, b) = (fly(&mut calm, 100_000), fly(&mut windy, 100_000));
+        for (k, (c, w)) in a.iter().zip(&b).enumerate() {
+            let t_s = (k as u64 * TICK_MS) as f64 / 1000.0;
+            let expected = wind.steady() * t_s;
+            let got = w[0].position() - c[0].position();
+            assert!((got - expected).norm() < 1e-6, "{t_s} s: {got:?}");
+            assert_eq!(w[0].heading, c[0].heading);
+        }
+    }
+
+    #[test]
+    fn reports_carry_the_ground_track_and_velocity_in_wind() {
+        let wind: WindSpec = "8@270".parse().unwrap();
+        for model in [TrafficModel::Paper, TrafficModel::Autopilot] {
+            let (_, mut t) = traffic(TURNS, model, wind, 1);
+            for k in 0..=10 {
+                t.advance_to(k * TICK_MS, &OWN, 0.0);
+            }
+            let s = t.states()[0];
+            let v = s.direction() * 15.0 + wind.steady();
+            let course = v.y.atan2(v.x);
+            let mut seen = 0;
+            for (_, m) in t.reports(1_000) {
+                match m {
+                    MavMessage::ADSB_VEHICLE(a) => {
+                        assert_eq!(a.heading, cdeg(course), "{model}");
+                        assert_eq!(a.hor_velocity, (v.norm() * 100.0).round() as u16);
+                        seen += 1;
+                    }
+                    MavMessage::GLOBAL_POSITION_INT(g) => {
+                        assert_eq!((g.vx, g.vy), (cm_s(v.x), cm_s(v.y)));
+                        assert_eq!(g.hdg, cdeg(s.heading), "the nose, not the track");
+                        seen += 1;
+                    }
+                    MavMessage::UTM_GLOBAL_POSITION(u) => {
+                        assert_eq!((u.vx, u.vy), (cm_s(v.x), cm_s(v.y)));
+                        seen += 1;
+                    }
+                    _ => {}
+                }
+            }
+            assert_eq!(seen, 3, "{model}");
+            // A westerly across the nose: the track is right of it.
+            assert!(wrap_angle(course - s.heading) > 0.4, "{model}");
+        }
+    }
 
     #[test]
     fn the_intercept_is_where_both_arrive_together() {
