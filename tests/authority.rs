@@ -319,6 +319,7 @@ async fn with_fault(
                 every: 1,
                 from: FAULT_S as u64,
             }),
+            ..RunOptions::default()
         },
         _ => RunOptions::default(),
     };

@@ -246,6 +246,7 @@ async fn solver_trouble(
             every,
             from: 0,
         }),
+        ..RunOptions::default()
     };
     fly(builtin("paper-crossing"), Vec::new(), run).await
 }
