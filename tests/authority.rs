@@ -1,18 +1,22 @@
-//! End to end, daemon and simulator on loopback UDP: the pilot keeps
-//! authority, and every way the setpoint stream can fail ends out of the
-//! guided mode in `guidance.on_failure`'s mode (issue 10, items 1-3).
+//! End to end, the daemon against the simulator: the pilot keeps authority,
+//! and every way the setpoint stream can fail ends out of the guided mode in
+//! `guidance.on_failure`'s mode (issue 10, items 1-3).
 //!
 //! One encounter throughout, `paper-crossing`, whose engagement starts at
 //! about 9-10 s of simulated time for every flavour; faults come at
 //! [`FAULT_S`], while engaged, and runs stop a few seconds after the
 //! failsafe can have shown.
 //!
-//! - Authority runs (the pilot's AUTO, a ground station's target) go as
-//!   fast as possible: lockstepped, their assertions are on simulated time.
-//! - Failsafe runs go at speed-up 1, because the daemon's failsafe timer
-//!   (`guidance.failsafe_after_s`, 2 s) is wall time. The bound on the
+//! - Authority and failsafe runs fly in-process on a paused clock
+//!   (`sitl::flight`): every timer of the daemon (the failsafe's
+//!   `guidance.failsafe_after_s`, 2 s, its heartbeat, the link watch) and
+//!   the shutdown at [`FAULT_S`] run on virtual time at speed-up 1, as fast
+//!   as the machine goes and the same every run. The bound on the
 //!   longest guided silence, 5 s, leaves `failsafe_after_s` (2 s), a
 //!   heartbeat period (1 s) for the mode to show and a retry (1 s) of slack.
+//! - The SIGKILL runs kill the daemon binary, a child process on loopback
+//!   UDP and the wall clock: the kill waits, polling, for the flight to be
+//!   [`FAULT_S`] in with the daemon holding control.
 //! - For a total link outage the daemon cannot act until the link returns,
 //!   so the bound is measured from the link's return (`until_s`) to the
 //!   autopilot's exit from the guided mode in `mode_changes`.
@@ -25,16 +29,20 @@
 
 mod flight;
 
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::time::Duration;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
 
 use intentcas::config::{Autopilot, Config, FailureAction};
 use intentcas::daemon::{RunOptions, SolverFault};
-use intentcas::link::MavMessage;
 use intentcas::link::dialect::{MavCmd, MavSeverity};
+use intentcas::link::{MavMessage, frame};
 use intentcas::model::Point;
 use intentcas::mpc::{Fault, FaultKind};
+use intentcas::sitl::flight::{self as sitl_flight, FlightOptions};
 use intentcas::sitl::{
     FlightMode, GroundStation, ModeChangeBy, Outage, OutageKind, Sitl, SitlOptions, SitlReport,
 };
@@ -63,6 +71,21 @@ fn encounter(until_s: f64) -> intentcas::encounter::Encounter {
     let mut enc = flight::builtin("paper-crossing");
     enc.duration_s = until_s;
     enc
+}
+
+/// One flight to fly, on a thread of its own.
+type Job<'a, T> = Box<dyn FnOnce() -> T + Send + 'a>;
+
+/// Every job at once, each on a thread of its own (an in-process flight
+/// has a runtime of its own); their results in order.
+fn in_parallel<T: Send>(jobs: Vec<Job<'_, T>>) -> Vec<T> {
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = jobs.into_iter().map(|job| scope.spawn(job)).collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("the flight did not panic"))
+            .collect()
+    })
 }
 
 /// The daemon's configuration for `autopilot`, with a state directory of its own.
@@ -136,26 +159,19 @@ fn is_guided_command(m: &MavMessage) -> bool {
 
 // ---------------------------------------------------------------- authority
 
-/// One lockstepped run at full speed with a ground station's `script`; the
-/// report and the daemon's messages.
-async fn with_pilot(
+/// One run in-process with a ground station's `script`; the report and the
+/// daemon's messages.
+fn with_pilot(
     name: &str,
     autopilot: Autopilot,
     script: GroundStation,
 ) -> (SitlReport, Vec<(f64, MavMessage)>) {
     let tlog = temp_dir(&format!("{name}-tlog")).join("run.tlog");
-    let path = tlog.clone();
-    let f = flight::fly(
-        encounter(FAULT_S + AFTER_S),
-        config(name, autopilot),
-        RunOptions::default(),
-        move |o| {
-            o.speedup = None;
-            o.ground_station = script;
-            o.tlog = Some(path);
-        },
-    )
-    .await;
+    let mut o = FlightOptions::new(encounter(FAULT_S + AFTER_S));
+    o.sitl.autopilot = autopilot;
+    o.sitl.ground_station = script;
+    o.sitl.tlog = Some(tlog.clone());
+    let f = sitl_flight::fly_in_process(o).expect("flies");
     (f.sitl, daemon_messages(&tlog))
 }
 
@@ -232,52 +248,48 @@ fn assert_target_not_streamed_over(
     );
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn the_pilot_and_a_ground_station_keep_authority() {
+#[test]
+fn the_pilot_and_a_ground_station_keep_authority() {
+    use Autopilot::{ArdupilotCopter as Copter, ArdupilotPlane as Plane, Px4};
     let to = Point::new(300.0, 200.0);
-    let auto = |ap: Autopilot| async move {
-        with_pilot(
-            &format!("auto-{ap}"),
-            ap,
-            GroundStation::new().set_mode(FAULT_S, FlightMode::Auto),
-        )
-        .await
-    };
-    let ((c_auto, c_auto_sent), (p_auto, p_auto_sent), (a_auto, a_auto_sent)) = tokio::join!(
-        auto(Autopilot::ArdupilotCopter),
-        auto(Autopilot::Px4),
-        auto(Autopilot::ArdupilotPlane)
-    );
-    assert_pilot_auto_obeyed(Autopilot::ArdupilotCopter, &c_auto, &c_auto_sent);
-    assert_pilot_auto_obeyed(Autopilot::Px4, &p_auto, &p_auto_sent);
-    assert_pilot_auto_obeyed(Autopilot::ArdupilotPlane, &a_auto, &a_auto_sent);
-
-    let ((c_fly, c_fly_sent), (c_rep, c_rep_sent), (p_fly, p_fly_sent), (a_rep, a_rep_sent)) = tokio::join!(
-        with_pilot(
+    let auto = || GroundStation::new().set_mode(FAULT_S, FlightMode::Auto);
+    let runs: Vec<(&str, Autopilot, GroundStation)> = vec![
+        ("auto-copter", Copter, auto()),
+        ("auto-px4", Px4, auto()),
+        ("auto-plane", Plane, auto()),
+        (
             "flyto-copter",
-            Autopilot::ArdupilotCopter,
-            GroundStation::new().fly_to(FAULT_S, to)
+            Copter,
+            GroundStation::new().fly_to(FAULT_S, to),
         ),
-        with_pilot(
+        (
             "repos-copter",
-            Autopilot::ArdupilotCopter,
-            GroundStation::new().reposition(FAULT_S, to)
+            Copter,
+            GroundStation::new().reposition(FAULT_S, to),
         ),
-        with_pilot(
-            "flyto-px4",
-            Autopilot::Px4,
-            GroundStation::new().fly_to(FAULT_S, to)
-        ),
-        with_pilot(
+        ("flyto-px4", Px4, GroundStation::new().fly_to(FAULT_S, to)),
+        (
             "repos-plane",
-            Autopilot::ArdupilotPlane,
-            GroundStation::new().reposition(FAULT_S, to)
+            Plane,
+            GroundStation::new().reposition(FAULT_S, to),
         ),
+    ];
+    let done = in_parallel(
+        runs.iter()
+            .map(|(name, ap, script)| {
+                let script = script.clone();
+                Box::new(move || with_pilot(name, *ap, script))
+                    as Job<'_, (SitlReport, Vec<(f64, MavMessage)>)>
+            })
+            .collect(),
     );
-    assert_target_not_streamed_over(Autopilot::ArdupilotCopter, &c_fly, &c_fly_sent, FAULT_S);
-    assert_target_not_streamed_over(Autopilot::ArdupilotCopter, &c_rep, &c_rep_sent, FAULT_S);
-    assert_target_not_streamed_over(Autopilot::Px4, &p_fly, &p_fly_sent, FAULT_S);
-    assert_target_not_streamed_over(Autopilot::ArdupilotPlane, &a_rep, &a_rep_sent, FAULT_S);
+    for ((name, ap, _), (s, sent)) in runs.iter().zip(&done) {
+        if name.starts_with("auto") {
+            assert_pilot_auto_obeyed(*ap, s, sent);
+        } else {
+            assert_target_not_streamed_over(*ap, s, sent, FAULT_S);
+        }
+    }
 }
 
 // ---------------------------------------------------------------- failsafes
@@ -297,20 +309,19 @@ enum FaultCase {
     SolverCrash,
 }
 
-/// One failsafe run at speed-up 1; the simulator's report and how long it
-/// took.
-async fn with_fault(
-    name: &str,
-    autopilot: Autopilot,
-    fault: FaultCase,
-    on_failure: FailureAction,
-) -> SitlReport {
-    let mut c = config(name, autopilot);
-    c.guidance.on_failure = on_failure;
-    let run = match fault {
+/// One failsafe run in-process on a paused clock; the simulator's report.
+fn with_fault(autopilot: Autopilot, fault: FaultCase, on_failure: FailureAction) -> SitlReport {
+    let mut until_s = FAULT_S + AFTER_S;
+    if let FaultCase::Link(s) | FaultCase::Position(s) = fault {
+        until_s += s;
+    }
+    let mut o = FlightOptions::new(encounter(until_s));
+    o.config.guidance.on_failure = on_failure;
+    o.sitl.autopilot = autopilot;
+    if fault == FaultCase::SolverCrash {
         // A solve runs at every 1 s step from the first (the intruder is
         // heard from the start): solve number FAULT_S is at about FAULT_S.
-        FaultCase::SolverCrash => RunOptions {
+        o.run = RunOptions {
             solver_fault: Some(SolverFault {
                 fault: Fault {
                     after_qps: 0,
@@ -319,54 +330,36 @@ async fn with_fault(
                 every: 1,
                 from: FAULT_S as u64,
             }),
-        },
-        _ => RunOptions::default(),
-    };
-    let mut until_s = FAULT_S + AFTER_S;
-    let mut d = flight::Daemon::start(c, run).await;
-    let port = d.port();
-    let mut o = SitlOptions {
-        autopilot,
-        wait_for_daemon: Some(Duration::from_secs(10)),
-        ..SitlOptions::new(encounter(until_s), format!("udpout:127.0.0.1:{port}"))
-    };
-    match fault {
-        FaultCase::Link(s) => o.outages = vec![Outage::new(OutageKind::Link, FAULT_S, FAULT_S + s)],
-        FaultCase::Position(s) => {
-            o.outages = vec![Outage::new(OutageKind::Position, FAULT_S, FAULT_S + s)]
-        }
-        FaultCase::Reboot => o.reboot_at_s = Some(FAULT_S),
-        FaultCase::Shutdown | FaultCase::SolverCrash => {}
-    }
-    if let FaultCase::Link(s) | FaultCase::Position(s) = fault {
-        until_s += s;
-        o.encounter.duration_s = until_s;
-    }
-    if fault == FaultCase::Shutdown {
-        // Without a daemon every control boundary would wait the whole grace.
-        o.lockstep_grace = Duration::from_millis(200);
-    }
-    let sim = Sitl::bind(o).await.expect("the simulator binds");
-    let shutdown_at = (fault == FaultCase::Shutdown).then_some(Duration::from_secs_f64(FAULT_S));
-    let report = if let Some(at) = shutdown_at {
-        let stop = d.stopper();
-        let trigger = async move {
-            // Wall time at speed-up 1: the simulator's clock started within a
-            // heartbeat of now, so this lands about 1 s into the engagement
-            // at the earliest and well inside it.
-            tokio::time::sleep(at).await;
-            if let Some(s) = stop {
-                let _ = s.send(());
-            }
+            ..RunOptions::default()
         };
-        let (r, ()) = tokio::join!(sim.run(std::future::pending::<()>()), trigger);
-        r
-    } else {
-        sim.run(std::future::pending::<()>()).await
     }
-    .expect("the simulator ran");
-    d.stop().await;
-    report
+    match fault {
+        FaultCase::Link(s) => {
+            o.sitl.outages = vec![Outage::new(OutageKind::Link, FAULT_S, FAULT_S + s)]
+        }
+        FaultCase::Position(s) => {
+            o.sitl.outages = vec![Outage::new(OutageKind::Position, FAULT_S, FAULT_S + s)]
+        }
+        FaultCase::Reboot => o.sitl.reboot_at_s = Some(FAULT_S),
+        FaultCase::Shutdown => {
+            // On the runtime's (virtual) clock: the simulator's clock
+            // started within a heartbeat of the flight, so this lands
+            // about FAULT_S into it, well inside the engagement.
+            o.stop_daemon_after = Some(Duration::from_secs_f64(FAULT_S));
+            // Without a daemon every control boundary would wait the whole grace.
+            o.sitl.lockstep_grace = Duration::from_millis(200);
+        }
+        FaultCase::SolverCrash => {}
+    }
+    let s = sitl_flight::fly_in_process(o).expect("flies").sitl;
+    if fault == FaultCase::Shutdown {
+        // The daemon did go: the simulator's lockstep missed it after.
+        assert!(
+            s.lockstep_misses > 0,
+            "{autopilot}: the daemon was never shut down"
+        );
+    }
+    s
 }
 
 /// What the run must show: engaged before the fault, out of the guided mode
@@ -380,8 +373,9 @@ fn assert_failsafe(
     by: ModeChangeBy,
 ) -> u64 {
     let log = changes(s);
-    // A shutdown or kill is timed on the wall clock, which runs a little
-    // ahead of the simulator's (it starts once the daemon is heard).
+    // A shutdown is timed on the runtime's clock, which runs a little ahead
+    // of the simulator's (it starts once the daemon is heard); a kill waits
+    // for the simulator's clock but lands a poll or so after it.
     // The solver fault is counted in solves, about one a second.
     let from_s = if matches!(fault, FaultCase::Shutdown | FaultCase::SolverCrash) {
         FAULT_S - 2.0
@@ -439,18 +433,29 @@ fn assert_failsafe(
     silence
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn every_failsafe_path_hands_an_arducopter_to_its_mission() {
+#[test]
+fn every_failsafe_path_hands_an_arducopter_to_its_mission() {
     let ap = Autopilot::ArdupilotCopter;
     let resume = FailureAction::Resume;
-    let (link, position, reboot, shutdown, land, crash) = tokio::join!(
-        with_fault("c-link", ap, FaultCase::Link(6.0), resume),
-        with_fault("c-position", ap, FaultCase::Position(8.0), resume),
-        with_fault("c-reboot", ap, FaultCase::Reboot, resume),
-        with_fault("c-shutdown", ap, FaultCase::Shutdown, resume),
-        with_fault("c-land", ap, FaultCase::Position(8.0), FailureAction::Land),
-        with_fault("c-crash", ap, FaultCase::SolverCrash, resume),
-    );
+    let runs = [
+        (FaultCase::Link(6.0), resume),
+        (FaultCase::Position(8.0), resume),
+        (FaultCase::Reboot, resume),
+        (FaultCase::Shutdown, resume),
+        (FaultCase::Position(8.0), FailureAction::Land),
+        (FaultCase::SolverCrash, resume),
+    ];
+    let mut done = in_parallel(
+        runs.iter()
+            .map(|&(fault, on_failure)| {
+                Box::new(move || with_fault(ap, fault, on_failure)) as Job<'_, SitlReport>
+            })
+            .collect(),
+    )
+    .into_iter();
+    let mut next = || done.next().expect("a report per run");
+    let (link, position, reboot, shutdown, land, crash) =
+        (next(), next(), next(), next(), next(), next());
     assert_failsafe(
         "copter solver crash",
         FaultCase::SolverCrash,
@@ -496,37 +501,35 @@ async fn every_failsafe_path_hands_an_arducopter_to_its_mission() {
     );
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn px4_and_arduplane_failsafes_end_out_of_the_guided_mode() {
+#[test]
+fn px4_and_arduplane_failsafes_end_out_of_the_guided_mode() {
     use Autopilot::{ArdupilotPlane as Plane, Px4};
-    let resume = FailureAction::Resume;
-    let run = |what: &'static str, ap: Autopilot, fault: FaultCase| async move {
-        (
-            what,
-            fault,
-            with_fault(&what.replace(' ', "-"), ap, fault, resume).await,
-        )
-    };
-    let done = tokio::join!(
-        run("px4 link", Px4, FaultCase::Link(6.0)),
-        run("px4 position", Px4, FaultCase::Position(8.0)),
-        run("px4 shutdown", Px4, FaultCase::Shutdown),
-        run("plane link", Plane, FaultCase::Link(6.0)),
-        run("plane position", Plane, FaultCase::Position(8.0)),
-        run("plane shutdown", Plane, FaultCase::Shutdown),
-        run("px4 reboot", Px4, FaultCase::Reboot),
-        run("px4 solver crash", Px4, FaultCase::SolverCrash),
-        run("plane reboot", Plane, FaultCase::Reboot),
-        run("plane solver crash", Plane, FaultCase::SolverCrash),
+    let runs = [
+        ("px4 link", Px4, FaultCase::Link(6.0)),
+        ("px4 position", Px4, FaultCase::Position(8.0)),
+        ("px4 shutdown", Px4, FaultCase::Shutdown),
+        ("plane link", Plane, FaultCase::Link(6.0)),
+        ("plane position", Plane, FaultCase::Position(8.0)),
+        ("plane shutdown", Plane, FaultCase::Shutdown),
+        ("px4 reboot", Px4, FaultCase::Reboot),
+        ("px4 solver crash", Px4, FaultCase::SolverCrash),
+        ("plane reboot", Plane, FaultCase::Reboot),
+        ("plane solver crash", Plane, FaultCase::SolverCrash),
+    ];
+    let done = in_parallel(
+        runs.iter()
+            .map(|&(_, ap, fault)| {
+                Box::new(move || with_fault(ap, fault, FailureAction::Resume))
+                    as Job<'_, SitlReport>
+            })
+            .collect(),
     );
     // PX4 leaves OFFBOARD by itself COM_OF_LOSS_T (1 s) after the last
     // setpoint, for COM_OBL_RC_ACT (default 0, Position mode) when the link
     // or the positions fail; the daemon's failsafe then puts it in
     // on_failure's mode (MISSION): `assert_failsafe` allows that order.
-    for (what, fault, s) in [
-        done.0, done.1, done.2, done.3, done.4, done.5, done.6, done.7, done.8, done.9,
-    ] {
-        assert_failsafe(what, fault, &s, FlightMode::Auto, ModeChangeBy::Daemon);
+    for ((what, _, fault), s) in runs.iter().zip(&done) {
+        assert_failsafe(what, *fault, s, FlightMode::Auto, ModeChangeBy::Daemon);
     }
 }
 
@@ -580,8 +583,49 @@ async fn a_killed_daemon_restarted_hands_the_aircraft_to_the_failsafe() {
     }
 }
 
-/// The daemon binary SIGKILLed about `FAULT_S` into a flight of `ap` and
-/// started again on the same state directory; the simulator's report.
+/// Between the simulator (`udpin`) and the daemon binary (`udpout` to the
+/// relay): forwards both ways until `done`, the daemon being whoever spoke
+/// last that is not the simulator (a restarted daemon has a new port), and
+/// keeps the simulator's latest vehicle time, ms, in `vehicle_ms`.
+async fn run_relay(
+    socket: tokio::net::UdpSocket,
+    sim: SocketAddr,
+    vehicle_ms: Arc<AtomicU64>,
+    done: Arc<AtomicBool>,
+) {
+    let mut daemon: Option<SocketAddr> = None;
+    let mut buf = vec![0u8; 65_536];
+    while !done.load(Ordering::Relaxed) {
+        let Ok(Ok((n, from))) =
+            tokio::time::timeout(Duration::from_millis(100), socket.recv_from(&mut buf)).await
+        else {
+            continue;
+        };
+        let datagram = &buf[..n];
+        if from == sim {
+            frame::split_datagram(datagram, |bytes, layout| {
+                if let Ok(MavMessage::GLOBAL_POSITION_INT(p)) = frame::decode(bytes, &layout) {
+                    vehicle_ms.store(u64::from(p.time_boot_ms), Ordering::Relaxed);
+                }
+            });
+            if let Some(daemon) = daemon {
+                let _ = socket.send_to(datagram, daemon).await;
+            }
+        } else {
+            daemon = Some(from);
+            let _ = socket.send_to(datagram, sim).await;
+        }
+    }
+}
+
+/// The daemon binary SIGKILLed `FAULT_S` into a flight of `ap`, while it
+/// holds control, and started again on the same state directory; the
+/// simulator's report.
+///
+/// On the wall clock at speed-up 1, by necessity: the daemon is a child
+/// process on real UDP. The kill waits for the flight itself, polled every
+/// 50 ms: the simulator's clock (read by a relay between the two) at
+/// `FAULT_S` and the daemon's `control.json` saying it holds control.
 async fn killed_and_restarted(ap: Autopilot) -> SitlReport {
     let name = format!("sigkill-{ap}");
     let dir = temp_dir(&name);
@@ -594,18 +638,41 @@ async fn killed_and_restarted(ap: Autopilot) -> SitlReport {
     })
     .await
     .expect("the simulator binds");
-    let port = sim.local_addr().expect("bound").port();
+    let sim_addr = sim.local_addr().expect("bound");
+    let relay = tokio::net::UdpSocket::bind("127.0.0.1:0")
+        .await
+        .expect("binds");
+    let relay_port = relay.local_addr().expect("bound").port();
+    let vehicle_ms = Arc::new(AtomicU64::new(0));
+    let done = Arc::new(AtomicBool::new(false));
+    let relaying = tokio::spawn(run_relay(
+        relay,
+        sim_addr,
+        Arc::clone(&vehicle_ms),
+        Arc::clone(&done),
+    ));
     let mut c = config(&format!("{name}-state"), ap);
-    c.link.connect = format!("udpout:127.0.0.1:{port}");
+    c.link.connect = format!("udpout:127.0.0.1:{relay_port}");
+    let control = c
+        .daemon
+        .state_dir
+        .clone()
+        .expect("a state directory")
+        .join(intentcas::daemon::state::CONTROL_FILE);
     let file = dir.join("intentcas.toml");
     std::fs::write(&file, toml::to_string(&c).expect("the config serialises")).expect("config");
     let first = Reaper(Some(spawn_daemon(&file, &dir.join("first.log"))));
     let killer = async move {
         let mut first = first;
-        // Wall time at speed-up 1, from before the simulator's clock starts
-        // (the daemon binary takes a moment to start): about 1-4 s into the
-        // engagement.
-        tokio::time::sleep(Duration::from_secs_f64(FAULT_S)).await;
+        let fault_ms = (FAULT_S * 1000.0) as u64;
+        let deadline = Instant::now() + Duration::from_secs(120);
+        while vehicle_ms.load(Ordering::Relaxed) < fault_ms || !control.exists() {
+            assert!(
+                Instant::now() < deadline,
+                "{ap}: the flight never reached {FAULT_S} s with the daemon in control"
+            );
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
         if let Some(mut child) = first.0.take() {
             // std's kill is SIGKILL on Unix: no shutdown path runs.
             child.kill().expect("SIGKILL");
@@ -615,5 +682,7 @@ async fn killed_and_restarted(ap: Autopilot) -> SitlReport {
     };
     let (report, second) = tokio::join!(sim.run(std::future::pending::<()>()), killer);
     drop(second);
+    done.store(true, Ordering::Relaxed);
+    relaying.await.expect("the relay did not panic");
     report.expect("the simulator ran")
 }

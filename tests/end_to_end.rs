@@ -1,32 +1,37 @@
-//! The simulator and the daemon together over real UDP on loopback, as
-//! `intentcas demo` runs them: the physical outcome of whole encounters.
+//! The simulator and the daemon together, as `intentcas simulate` and
+//! `intentcas demo` fly them ([`intentcas::sitl::flight`]): the physical
+//! outcome of whole encounters. They fly in-process on a paused clock
+//! (real MAVLink frames over an in-process link, every timer of the daemon
+//! on virtual time: deterministic, as fast as the machine goes), except the
+//! one test of what only real sockets on the wall clock can show: that a
+//! lockstepped flight over loopback UDP is the same at any speed-up.
 
-use intentcas::config::Autopilot;
-use intentcas::daemon::{DaemonReport, RunOptions};
-use intentcas::encounter::Encounter;
-use intentcas::sitl::{Sitl, SitlOptions, SitlReport};
+use std::sync::Arc;
 use std::time::Duration;
 
-mod flight;
+use intentcas::config::{Autopilot, Config};
+use intentcas::daemon::{self, DaemonReport, RunOptions};
+use intentcas::encounter::Encounter;
+use intentcas::link::{Identity, Link, LinkOptions};
+use intentcas::sitl::flight::{self, FlightOptions, Transport};
+use intentcas::sitl::{Sitl, SitlOptions, SitlReport};
 
 fn encounter(name: &str) -> Encounter {
-    flight::builtin(name)
+    let text = intentcas::scenarios::builtin(name).expect("built in");
+    Encounter::from_toml_str(text, name).expect("parses")
 }
 
-/// The daemon on a free port, and a simulator of `enc` sending to it; returns
+/// `enc` on `autopilot` flown in-process to the end, with `tlog` written;
 /// both reports.
-async fn fly(
+fn fly(
     enc: Encounter,
     autopilot: Autopilot,
-    speedup: Option<f64>,
     tlog: Option<std::path::PathBuf>,
 ) -> (SitlReport, DaemonReport) {
-    let config = flight::daemon_config(&enc, autopilot);
-    let f = flight::fly(enc, config, RunOptions::default(), |o| {
-        o.speedup = speedup;
-        o.tlog = tlog;
-    })
-    .await;
+    let mut options = FlightOptions::new(enc);
+    options.sitl.autopilot = autopilot;
+    options.sitl.tlog = tlog;
+    let f = flight::fly_in_process(options).expect("flies");
     (f.sitl, f.daemon)
 }
 
@@ -41,15 +46,13 @@ fn assert_safe_and_complete(name: &str, s: &SitlReport) {
     );
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn paper_crossing_ardupilot_engages_and_hands_back() {
+#[test]
+fn paper_crossing_ardupilot_engages_and_hands_back() {
     let (s, d) = fly(
         encounter("paper-crossing"),
         Autopilot::ArdupilotCopter,
         None,
-        None,
-    )
-    .await;
+    );
     assert_safe_and_complete("paper-crossing", &s);
     assert!(!s.engagements.is_empty(), "never engaged");
     let last = s.engagements.last().unwrap();
@@ -71,9 +74,9 @@ async fn paper_crossing_ardupilot_engages_and_hands_back() {
     );
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn paper_crossing_px4() {
-    let (s, _) = fly(encounter("paper-crossing"), Autopilot::Px4, None, None).await;
+#[test]
+fn paper_crossing_px4() {
+    let (s, _) = fly(encounter("paper-crossing"), Autopilot::Px4, None);
     assert_safe_and_complete("paper-crossing px4", &s);
     assert!(!s.engagements.is_empty(), "never took OFFBOARD");
     assert!(
@@ -83,8 +86,8 @@ async fn paper_crossing_px4() {
     );
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn no_conflict_no_takeover() {
+#[test]
+fn no_conflict_no_takeover() {
     // Traffic far to the east, flying away.
     let text = r#"
 name = "clear"
@@ -104,7 +107,7 @@ route = [ { x = 0.0, y = 4000.0 } ]
 intent = "route"
 "#;
     let enc = Encounter::from_toml_str(text, "clear").unwrap();
-    let (s, d) = fly(enc, Autopilot::ArdupilotCopter, None, None).await;
+    let (s, d) = fly(enc, Autopilot::ArdupilotCopter, None);
     assert!(s.mission_completed);
     assert!(
         s.engagements.is_empty(),
@@ -116,27 +119,33 @@ intent = "route"
     assert!(d.control_steps > 50, "the daemon kept stepping");
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn intent_none_next_and_three_intruders() {
+#[test]
+fn intent_none_next_and_three_intruders() {
     // three-intruders mixes none, next and route; next-only shares next only.
     for name in ["three-intruders", "next-only"] {
-        let (s, d) = fly(encounter(name), Autopilot::ArdupilotCopter, None, None).await;
+        let (s, d) = fly(encounter(name), Autopilot::ArdupilotCopter, None);
         assert_safe_and_complete(name, &s);
         assert!(!s.engagements.is_empty(), "{name}: never engaged");
         assert!(d.tracks >= 1, "{name}: no tracks");
     }
 }
 
+/// On loopback UDP and the wall clock, by necessity: what this shows is
+/// that the lockstep makes a flight over real sockets independent of how
+/// fast the wall clock lets the simulator go.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_same_seed_flies_the_same_at_any_speedup() {
-    let (a, _) = fly(encounter("head-on"), Autopilot::ArdupilotCopter, None, None).await;
-    let (b, _) = fly(
-        encounter("head-on"),
-        Autopilot::ArdupilotCopter,
-        Some(40.0),
-        None,
-    )
-    .await;
+    let on_loopback = |speedup: Option<f64>| async move {
+        let mut options = FlightOptions::new(encounter("head-on"));
+        options.transport = Transport::Loopback;
+        options.sitl.speedup = speedup;
+        flight::fly(options, std::future::pending::<()>())
+            .await
+            .expect("flies")
+            .sitl
+    };
+    let a = on_loopback(None).await;
+    let b = on_loopback(Some(40.0)).await;
     // Say where they part, not a thousand samples.
     let first_difference = a
         .trajectory
@@ -151,37 +160,114 @@ async fn the_same_seed_flies_the_same_at_any_speedup() {
     assert_eq!(a, b);
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+/// Forwards every frame that arrives on `from` to `to` exactly as it came
+/// (ids, sequence, signature untouched), or drops it with no `to` (an
+/// autopilot that is not there), until `from` closes.
+async fn relay(from: Arc<Link>, to: Option<Arc<Link>>) {
+    loop {
+        match from.recv_frame().await {
+            Ok(r) => {
+                if let Some(to) = &to {
+                    let _ = to.send_frame_bytes(&r.frame).await;
+                }
+            }
+            Err(e) if e.is_transient() => {}
+            Err(_) => return,
+        }
+    }
+}
+
+/// The daemon's end of a relay to simulators that come and go, the way
+/// an autopilot's UDP endpoint stays while the autopilot reboots; the
+/// relay's tasks.
+struct Relay {
+    daemon_side: Arc<Link>,
+    tasks: Vec<tokio::task::JoinHandle<()>>,
+}
+
+impl Relay {
+    fn stop(&mut self) {
+        for t in self.tasks.drain(..) {
+            t.abort();
+        }
+    }
+
+    /// A link for a new simulator, joined to the daemon's side.
+    fn connect(&mut self) -> Link {
+        self.stop();
+        let (sim, sim_side) = Link::memory_pair(
+            Sitl::link_options(None),
+            LinkOptions::new(Identity {
+                system_id: 1,
+                component_id: 191,
+            }),
+        )
+        .expect("a memory pair");
+        let sim_side = Arc::new(sim_side);
+        self.tasks = vec![
+            tokio::spawn(relay(
+                Arc::clone(&self.daemon_side),
+                Some(Arc::clone(&sim_side)),
+            )),
+            tokio::spawn(relay(sim_side, Some(Arc::clone(&self.daemon_side)))),
+        ];
+        sim
+    }
+
+    /// No simulator: what the daemon sends goes nowhere.
+    fn disconnect(&mut self) {
+        self.stop();
+        self.tasks = vec![tokio::spawn(relay(Arc::clone(&self.daemon_side), None))];
+    }
+}
+
+/// In-process on a paused clock: the 40 s of flight before the cut, the
+/// daemon's 3 s link watch and the silence after are virtual time.
+#[tokio::test(start_paused = true)]
 async fn link_loss_stops_the_stream_and_recovers() {
     let enc = encounter("paper-crossing");
-    let config = flight::daemon_config(&enc, Autopilot::ArdupilotCopter);
-    let d = flight::Daemon::start(config, RunOptions::default()).await;
-    let port = d.port();
+    let config = flight::daemon_config(&Config::default(), &enc, Autopilot::ArdupilotCopter)
+        .expect("a configuration");
+    let (daemon_link, daemon_side) = Link::memory_pair(
+        daemon::link_options(&config).expect("link options"),
+        Sitl::link_options(None),
+    )
+    .expect("a memory pair");
+    let mut relay = Relay {
+        daemon_side: Arc::new(daemon_side),
+        tasks: Vec::new(),
+    };
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let run = RunOptions {
+        stateless: true,
+        ..RunOptions::default()
+    };
+    let d = tokio::spawn(daemon::run_on_link_with(config, daemon_link, run, async {
+        let _ = stopped.await;
+    }));
+    let sim_options = || SitlOptions {
+        wait_for_daemon: Some(Duration::from_secs(10)),
+        ..SitlOptions::new(enc.clone(), "memory")
+    };
     // First flight: cut off in the middle of the engagement (40 s simulated).
-    let mut so = SitlOptions::new(enc.clone(), format!("udpout:127.0.0.1:{port}"));
-    so.speedup = Some(20.0);
-    so.wait_for_daemon = Some(Duration::from_secs(10));
-    let first = Sitl::bind(so).await.unwrap();
-    let cut = tokio::time::sleep(Duration::from_millis(2000));
-    let s1 = first.run(cut).await.unwrap();
+    let first = Sitl::on_link(sim_options(), relay.connect()).expect("the simulator");
+    let s1 = first
+        .run(tokio::time::sleep(Duration::from_secs(40)))
+        .await
+        .unwrap();
     assert!(!s1.engagements.is_empty(), "engaged before the cut");
     // The daemon notices the silence (3 s) and keeps running.
+    relay.disconnect();
     tokio::time::sleep(Duration::from_millis(4500)).await;
     assert!(
         !d.is_finished(),
         "the daemon must keep running without its autopilot"
     );
     // The autopilot comes back (a reboot: its clock starts again at 0).
-    let mut so = SitlOptions::new(enc, format!("udpout:127.0.0.1:{port}"));
-    so.speedup = None;
-    so.wait_for_daemon = Some(Duration::from_secs(10));
-    let s2 = Sitl::bind(so)
-        .await
-        .unwrap()
-        .run(std::future::pending::<()>())
-        .await
-        .unwrap();
-    let report = d.stop().await;
+    let second = Sitl::on_link(sim_options(), relay.connect()).expect("the simulator");
+    let s2 = second.run(std::future::pending::<()>()).await.unwrap();
+    let _ = stop.send(());
+    let report = d.await.expect("no panic").expect("the daemon ran");
     assert!(report.link_losses >= 1, "link loss not noticed");
     assert_safe_and_complete("after the link came back", &s2);
     assert!(
@@ -190,8 +276,8 @@ async fn link_loss_stops_the_stream_and_recovers() {
     );
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn pymavlink_reads_our_wire_format() {
+#[test]
+fn pymavlink_reads_our_wire_format() {
     let has_pymavlink = std::process::Command::new("python3")
         .args(["-c", "import pymavlink"])
         .status()
@@ -206,10 +292,8 @@ async fn pymavlink_reads_our_wire_format() {
     let (s, _) = fly(
         encounter("paper-crossing"),
         Autopilot::ArdupilotCopter,
-        None,
         Some(tlog.clone()),
-    )
-    .await;
+    );
     assert!(s.mission_completed);
     let script = r#"
 import sys

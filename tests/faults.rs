@@ -1,5 +1,5 @@
 //! Faults the daemon must live through, flown through the simulator and the
-//! daemon over loopback UDP: traffic worse than modelled (pursuing, turning
+//! daemon in-process on a paused clock (`sitl::flight`): traffic worse than modelled (pursuing, turning
 //! harder than it declares, leaving its declared route, starting inside rho)
 //! and trouble in the solver (Clarabel failing, the time budget running out)
 //! injected into the running daemon.
@@ -15,6 +15,7 @@ use intentcas::daemon::{DaemonReport, RunOptions, SolverFault};
 use intentcas::encounter::Encounter;
 use intentcas::model::Point;
 use intentcas::mpc::{Fault, FaultKind};
+use intentcas::sitl::flight::{self, FlightOptions};
 use intentcas::sitl::{
     Sitl, SitlError, SitlOptions, SitlReport, TrafficBehaviour, TrafficFault, run_sitl,
 };
@@ -27,23 +28,27 @@ fn fault_encounter(name: &str) -> Encounter {
     Encounter::load(&path).unwrap_or_else(|e| panic!("{path}: {e}"))
 }
 
-mod flight;
-
-use flight::builtin;
+fn builtin(name: &str) -> Encounter {
+    let text = intentcas::scenarios::builtin(name).expect("built in");
+    Encounter::from_toml_str(text, name).expect("parses")
+}
 
 /// The simulator of `enc` with `faults` and the daemon with `run`, to the
-/// end; the daemon's task must end cleanly (no panic, no error).
+/// end, in-process on a paused clock (`sitl::flight`); the daemon's task
+/// must end cleanly (no panic, no error).
 async fn fly(
     enc: Encounter,
     faults: Vec<TrafficFault>,
     run: RunOptions,
 ) -> (SitlReport, DaemonReport) {
-    let config = flight::daemon_config(&enc, Autopilot::ArdupilotCopter);
-    let f = flight::fly(enc, config, run, |o| {
-        o.speedup = None;
-        o.traffic_faults = faults;
-    })
-    .await;
+    let mut options = FlightOptions::new(enc);
+    options.sitl.autopilot = Autopilot::ArdupilotCopter;
+    options.sitl.traffic_faults = faults;
+    options.run = run;
+    let f = tokio::task::spawn_blocking(move || flight::fly_in_process(options))
+        .await
+        .expect("the flight's thread")
+        .expect("flies");
     (f.sitl, f.daemon)
 }
 
@@ -246,6 +251,7 @@ async fn solver_trouble(
             every,
             from: 0,
         }),
+        ..RunOptions::default()
     };
     fly(builtin("paper-crossing"), Vec::new(), run).await
 }

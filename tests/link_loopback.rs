@@ -339,8 +339,13 @@ async fn tcp_client_reconnects_when_the_server_comes_back() {
         client.send(&heartbeat(3)).await,
         Err(LinkError::Closed)
     ));
-    // Let a few reconnection attempts fail against the closed port.
-    tokio::time::sleep(Duration::from_millis(150)).await;
+    // A few reconnection attempts fail against the closed port (real TCP:
+    // the wait is on the attempts the kernel refuses, not a fixed time).
+    let failed = client.stats().connect_failures;
+    eventually("reconnection attempts fail", || {
+        client.stats().connect_failures >= failed + 3
+    })
+    .await;
     assert!(!client.is_connected());
 
     // The server comes back on the same port.
@@ -390,8 +395,13 @@ async fn reconnection_progresses_while_a_fast_timer_cancels_recv() {
             }
         })
     };
-    // Let attempts fail until the backoff is at its longest.
-    tokio::time::sleep(Duration::from_millis(600)).await;
+    // Attempts fail until the backoff is at its longest (20, 40, 80, 160,
+    // then 200 ms from the fifth failure) and one attempt has waited it out:
+    // real TCP, so the failures are counted, not timed.
+    eventually("the backoff reaches its longest", || {
+        client.stats().connect_failures >= 6
+    })
+    .await;
     assert!(!client.is_connected());
     let server = Arc::new(
         Link::open(&format!("tcpin:127.0.0.1:{port}"), options(AUTOPILOT))

@@ -3,36 +3,53 @@
 //! `paper-crossing` when up to 30 % of the datagrams never arrive, and that
 //! a lossy run is still reproducible from its seed.
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use intentcas::config::Autopilot;
-use intentcas::daemon::{DaemonReport, RunOptions};
+use intentcas::daemon::DaemonReport;
 use intentcas::encounter::Encounter;
+use intentcas::sitl::flight::{self, FlightOptions, Transport};
 use intentcas::sitl::{LinkFaults, Sitl, SitlError, SitlOptions, SitlReport};
 
-mod flight;
-
 fn encounter(name: &str) -> Encounter {
-    flight::builtin(name)
+    let text = intentcas::scenarios::builtin(name).expect("built in");
+    Encounter::from_toml_str(text, name).expect("parses")
 }
 
-/// The daemon on a free port and a simulator of `enc` over a link with
-/// `faults`, both to the end; the reports and the wall time taken.
+/// How a flight is flown: in-process on a paused clock, or on loopback UDP
+/// at a speed-up (`None`: as fast as possible).
+#[derive(Clone, Copy)]
+enum Over {
+    InProcess,
+    Loopback(Option<f64>),
+}
+
+/// The daemon and a simulator of `enc` over a link with `faults`, both to
+/// the end; the reports and the wall time taken.
 async fn fly(
     enc: Encounter,
     autopilot: Autopilot,
     faults: LinkFaults,
     seed: u64,
-    speedup: Option<f64>,
+    over: Over,
 ) -> (SitlReport, DaemonReport, Duration) {
-    let config = flight::daemon_config(&enc, autopilot);
-    let f = flight::fly(enc, config, RunOptions::default(), |o| {
-        o.speedup = speedup;
-        o.seed = seed;
-        o.link = faults;
-    })
-    .await;
-    (f.sitl, f.daemon, f.wall)
+    let mut options = FlightOptions::new(enc);
+    options.sitl.autopilot = autopilot;
+    options.sitl.seed = seed;
+    options.sitl.link = faults;
+    let started = Instant::now();
+    let f = match over {
+        Over::InProcess => tokio::task::spawn_blocking(move || flight::fly_in_process(options))
+            .await
+            .expect("the flight's thread"),
+        Over::Loopback(speedup) => {
+            options.transport = Transport::Loopback;
+            options.sitl.speedup = speedup;
+            flight::fly(options, std::future::pending::<()>()).await
+        }
+    }
+    .expect("flies");
+    (f.sitl, f.daemon, started.elapsed())
 }
 
 /// Figures for the record (run with `--nocapture` to see them).
@@ -99,7 +116,7 @@ async fn thirty_percent_loss_both_ways_keeps_rho_and_completes_paper_crossing() 
         Autopilot::ArdupilotCopter,
         faults,
         1,
-        None,
+        Over::InProcess,
     )
     .await;
     show("30 % loss", &s, &d, wall);
@@ -126,7 +143,14 @@ async fn duplication_reordering_and_latency_on_top_of_loss_are_survived() {
         latency: Duration::from_millis(200),
     };
     for autopilot in [Autopilot::ArdupilotCopter, Autopilot::Px4] {
-        let (s, d, wall) = fly(encounter("paper-crossing"), autopilot, faults, 3, None).await;
+        let (s, d, wall) = fly(
+            encounter("paper-crossing"),
+            autopilot,
+            faults,
+            3,
+            Over::InProcess,
+        )
+        .await;
         let what = format!("{autopilot}: 10 % loss, 20 % dup, 20 % reorder, 200 ms");
         show(&what, &s, &d, wall);
         assert_flown_safely(&what, &s);
@@ -148,18 +172,20 @@ async fn a_lossy_run_is_reproducible_from_its_seed() {
         reorder: 0.1,
         latency: Duration::from_millis(100),
     };
-    let run = |seed, speedup| {
+    let run = |seed, over| {
         fly(
             encounter("head-on"),
             Autopilot::ArdupilotCopter,
             faults,
             seed,
-            speedup,
+            over,
         )
     };
-    let (a, _, wa) = run(5, None).await;
-    let (b, _, wb) = run(5, Some(40.0)).await;
-    let (c, _, wc) = run(6, None).await;
+    // On loopback UDP and the wall clock, by necessity: the lockstep must
+    // make a lossy flight over real sockets independent of the speed-up.
+    let (a, _, wa) = run(5, Over::Loopback(None)).await;
+    let (b, _, wb) = run(5, Over::Loopback(Some(40.0))).await;
+    let (c, _, wc) = run(6, Over::Loopback(None)).await;
     eprintln!("walls {wa:?} {wb:?} {wc:?}");
     let first_difference = a
         .trajectory

@@ -168,9 +168,46 @@ async fn thirty_two_systems_claiming_65535_items_stay_bounded() {
         seq = seq.wrapping_add(1);
         let _ = socket.send_to(&encode(ids, seq, m), daemon_addr).await;
     };
-    // The own autopilot first (the daemon learns the vehicle clock from it).
-    send((1, 1), &heartbeat(MavType::MAV_TYPE_QUADROTOR)).await;
-    tokio::time::sleep(Duration::from_secs(1)).await;
+    // The own autopilot first (the daemon learns the vehicle clock from it),
+    // until the daemon has taken it: it asks for its mission, answered
+    // (none). The daemon is a child process on a real socket, so this polls
+    // the socket in 50 ms steps, up to a deadline.
+    let taken = Instant::now();
+    let mut beat: Option<Instant> = None;
+    loop {
+        assert!(
+            taken.elapsed() < Duration::from_secs(20),
+            "the daemon never asked the autopilot for its mission"
+        );
+        if beat.is_none_or(|t| t.elapsed() >= Duration::from_secs(1)) {
+            beat = Some(Instant::now());
+            send((1, 1), &heartbeat(MavType::MAV_TYPE_QUADROTOR)).await;
+        }
+        let Ok(Ok((n, from))) =
+            tokio::time::timeout(Duration::from_millis(50), socket.recv_from(&mut buf)).await
+        else {
+            continue;
+        };
+        if from != daemon_addr {
+            continue;
+        }
+        let mut own = None;
+        frame::split_datagram(&buf[..n], |bytes, layout| {
+            let to = (
+                u8::try_from(layout.header.system_id).unwrap_or(0),
+                layout.header.component_id,
+            );
+            if let Ok(m @ MavMessage::MISSION_REQUEST_LIST(_)) = frame::decode(bytes, &layout)
+                && let Some((1, reply)) = answer(&m, to)
+            {
+                own = Some(reply);
+            }
+        });
+        if let Some(reply) = own {
+            send((1, 1), &reply).await;
+            break;
+        }
+    }
     let before = rss_kb(pid);
 
     let mut items = 0u64;

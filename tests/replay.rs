@@ -3,8 +3,8 @@
 //! - the real reference logs (`../shared/reference-data/tlogs`, compared with
 //!   what pymavlink read in them): no traffic, so nothing to avoid, with their
 //!   real own track and duration;
-//! - a log the simulator wrote while the daemon flew `paper-crossing` over
-//!   loopback UDP: the replay finds the intruder with the separation the
+//! - a log the simulator wrote while the daemon flew `paper-crossing`
+//!   in-process (`sitl::flight`): the replay finds the intruder with the separation the
 //!   simulator measured, and conflicts and an engagement when the daemon had
 //!   them; the same log damaged (garbage, a bad checksum, an unknown id, a
 //!   truncated tail) gives the right counts;
@@ -15,19 +15,20 @@ use std::net::UdpSocket;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use indicatif::ProgressBar;
 use intentcas::config::{Autopilot, Config};
-use intentcas::daemon::{DaemonReport, RunOptions};
+use intentcas::daemon::DaemonReport;
+use intentcas::encounter::Encounter;
 use intentcas::link::{MavMessage, frame};
 use intentcas::replay::{
     self, OwnChoice, PlayOptions, Rate, ReplayError, ReplayOptions, ReplayReport,
 };
 use intentcas::sitl::SitlReport;
+use intentcas::sitl::flight::{self as sitl_flight, FlightOptions};
 use intentcas::tlog::{TIMESTAMP_LEN, TlogReader};
-
-mod flight;
 
 #[path = "support/shared.rs"]
 mod shared;
@@ -259,24 +260,20 @@ fn px4_flight() -> &'static Flight {
     FLIGHT.get_or_init(|| fly(Autopilot::Px4))
 }
 
+/// `paper-crossing` on `autopilot`, flown in-process on a paused clock
+/// (`sitl::flight`) with the simulator's tlog kept.
 fn fly(autopilot: Autopilot) -> Flight {
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
-    let enc = flight::builtin("paper-crossing");
-    let config = flight::daemon_config(&enc, autopilot);
+    let enc = Encounter::from_toml_str(
+        intentcas::scenarios::builtin("paper-crossing").expect("built in"),
+        "paper-crossing",
+    )
+    .expect("parses");
+    let config = sitl_flight::daemon_config(&Config::default(), &enc, autopilot).expect("config");
     let tlog = temp_dir("flight").join(format!("paper-crossing-{autopilot}.tlog"));
-    let flown = runtime.block_on(flight::fly(
-        enc,
-        config.clone(),
-        RunOptions::default(),
-        |o| {
-            o.speedup = None;
-            o.tlog = Some(tlog.clone());
-        },
-    ));
+    let mut options = FlightOptions::new(enc);
+    options.sitl.autopilot = autopilot;
+    options.sitl.tlog = Some(tlog.clone());
+    let flown = sitl_flight::fly_in_process(options).expect("flies");
     Flight {
         tlog,
         sitl: flown.sitl,
@@ -681,37 +678,50 @@ fn the_binary_prints_one_json_object() {
 // ---- --to ----
 
 /// Counts datagrams on `socket` until it has been quiet for `quiet`.
-fn receive_all(socket: UdpSocket, quiet: Duration) -> Vec<Vec<u8>> {
-    socket.set_read_timeout(Some(quiet)).unwrap();
+/// Every datagram that reaches `socket` until `played` is set and the
+/// socket has then gone quiet. Real UDP (what `--to` writes to), so read in
+/// steps of 100 ms; the end of the play, not a timer, ends the wait.
+fn receive_all(socket: UdpSocket, played: &AtomicBool) -> Vec<Vec<u8>> {
+    socket
+        .set_read_timeout(Some(Duration::from_millis(100)))
+        .unwrap();
     let mut got = Vec::new();
     let mut buf = [0u8; 2048];
-    while let Ok(n) = socket.recv(&mut buf) {
-        got.push(buf[..n].to_vec());
+    loop {
+        let done = played.load(Ordering::Acquire);
+        match socket.recv(&mut buf) {
+            Ok(n) => got.push(buf[..n].to_vec()),
+            Err(_) if done => return got,
+            Err(_) => {}
+        }
     }
-    got
 }
 
 fn play_to_socket(tlog_bytes: Vec<u8>, rate: Rate) -> (replay::PlayReport, Vec<Vec<u8>>) {
     let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
     let port = socket.local_addr().unwrap().port();
-    let receiver = std::thread::spawn(move || receive_all(socket, Duration::from_millis(1500)));
-    let runtime = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
-    let options = PlayOptions {
-        rate,
-        ..PlayOptions::default()
-    };
-    let report = runtime
-        .block_on(replay::play(
-            TlogReader::from_bytes(tlog_bytes),
-            &format!("udpout:127.0.0.1:{port}"),
-            &options,
-            &ProgressBar::hidden(),
-        ))
-        .unwrap();
-    (report, receiver.join().unwrap())
+    let played = AtomicBool::new(false);
+    std::thread::scope(|scope| {
+        let receiver = scope.spawn(|| receive_all(socket, &played));
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        let options = PlayOptions {
+            rate,
+            ..PlayOptions::default()
+        };
+        let report = runtime
+            .block_on(replay::play(
+                TlogReader::from_bytes(tlog_bytes),
+                &format!("udpout:127.0.0.1:{port}"),
+                &options,
+                &ProgressBar::hidden(),
+            ))
+            .unwrap();
+        played.store(true, Ordering::Release);
+        (report, receiver.join().unwrap())
+    })
 }
 
 #[test]

@@ -94,6 +94,21 @@ fn signed_with(key: [u8; 32], from: (u32, u8), m: &MavMessage) -> Vec<u8> {
     raw.raw_bytes().to_vec()
 }
 
+/// Bytes queued for the IPv4 UDP socket bound to `port`, from
+/// `/proc/net/udp` (Linux); `None` when there is no such socket.
+fn udp_receive_queue(port: u16) -> Option<u64> {
+    let table = std::fs::read_to_string("/proc/net/udp").expect("/proc/net/udp");
+    table.lines().skip(1).find_map(|line| {
+        let fields: Vec<&str> = line.split_whitespace().collect();
+        let local_port = fields.get(1)?.rsplit(':').next()?;
+        if u16::from_str_radix(local_port, 16).ok()? != port {
+            return None;
+        }
+        let rx = fields.get(4)?.split(':').nth(1)?;
+        u64::from_str_radix(rx, 16).ok()
+    })
+}
+
 /// What the attacker sent, by the refusal it must get.
 #[derive(Default)]
 struct Sent {
@@ -177,8 +192,18 @@ async fn a_signing_daemon_ignores_unsigned_commands_and_forged_positions_and_fli
         .expect("runs");
     done.store(true, Ordering::Relaxed);
     attacker.await.expect("attacker");
-    // Let the daemon read what is still queued before it stops.
-    tokio::time::sleep(Duration::from_millis(500)).await;
+    // Let the daemon read what is still queued before it stops: its socket
+    // is real (the attacker needs an endpoint of its own), so this polls the
+    // kernel's receive queue for it until empty (the link counts a frame in
+    // the same poll that takes its datagram off the queue).
+    let drained = std::time::Instant::now();
+    while udp_receive_queue(daemon_addr.port()).is_some_and(|bytes| bytes > 0) {
+        assert!(
+            drained.elapsed() < Duration::from_secs(10),
+            "the daemon did not read what was queued for it"
+        );
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
     let d = d.stop().await;
     assert!(state_dir.join("signing-timestamp").exists());
     let _ = std::fs::remove_dir_all(&state_dir);

@@ -106,6 +106,32 @@ impl Stage {
         self.done.load(Ordering::Relaxed)
     }
 
+    /// The vehicle clock, ms: the autopilot's last position's stamp.
+    fn vehicle_ms(&self) -> Option<u32> {
+        self.position().map(|p| p.time_boot_ms)
+    }
+
+    /// Waits (bounded) until the vehicle clock has run `ms` on from now, as
+    /// the autopilot's positions pass the relay; false if the flight ended
+    /// first. Polled every 10 ms: the flight is on real UDP and the wall
+    /// clock, and what ends the wait is the flight, not a timer.
+    async fn flown(&self, ms: u32) -> bool {
+        let Some(from) = self.vehicle_ms() else {
+            return false;
+        };
+        let start = Instant::now();
+        while start.elapsed() < ENGAGE_WAIT && !self.done() {
+            if self
+                .vehicle_ms()
+                .is_some_and(|now| now.wrapping_sub(from) >= ms)
+            {
+                return true;
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        false
+    }
+
     fn position(&self) -> Option<GLOBAL_POSITION_INT_DATA> {
         self.log.lock().unwrap().position.clone()
     }
@@ -384,16 +410,16 @@ async fn third_party_heartbeats_get_nothing_and_change_nothing() {
                 heard += 1;
             }
         }
-        // Anything still on its way.
-        while let Ok(Ok(_)) =
-            tokio::time::timeout(Duration::from_millis(300), socket.recv_from(&mut buf)).await
-        {
-            heard += 1;
-        }
-        (sent, heard)
+        (sent, heard, socket)
     })
     .await;
-    let (sent, heard) = o.stranger;
+    // Anything the daemon sent before it stopped is queued by now (loopback
+    // delivers within the send), so an empty queue is nothing more to come.
+    let (sent, mut heard, socket) = (o.stranger.0, o.stranger.1, &o.stranger.2);
+    let mut buf = [0u8; 2048];
+    while socket.try_recv_from(&mut buf).is_ok() {
+        heard += 1;
+    }
     println!("third party: {sent} heartbeats sent, {heard} datagrams heard");
     assert!(sent >= 100, "the stranger sent only {sent}");
     assert_eq!(heard, 0, "the stranger heard the daemon");
@@ -419,8 +445,8 @@ async fn a_forged_clock_resets_nothing() {
         let forged = encode(AUTOPILOT, &forged_clock());
         let socket = stranger_socket().await;
         socket.send_to(&forged, stage.daemon).await.expect("sends");
-        tokio::time::sleep(Duration::from_secs(3)).await;
-        if stage.done() {
+        // 12 s of flight (3 s of wall time at the speed-up) in between.
+        if !stage.flown(12_000).await {
             return 1;
         }
         stage.send_as_autopilot(&forged).await;
@@ -457,8 +483,8 @@ async fn a_forged_far_future_position_is_refused() {
         let forged = encode(AUTOPILOT, &MavMessage::GLOBAL_POSITION_INT(p));
         let socket = stranger_socket().await;
         socket.send_to(&forged, stage.daemon).await.expect("sends");
-        tokio::time::sleep(Duration::from_secs(2)).await;
-        if stage.done() {
+        // 8 s of flight (2 s of wall time at the speed-up) in between.
+        if !stage.flown(8_000).await {
             return 1;
         }
         stage.send_as_autopilot(&forged).await;
@@ -496,17 +522,19 @@ async fn forged_heartbeats_change_nothing() {
         );
         let socket = stranger_socket().await;
         let mut sent = 0;
+        // 6 s of flight (1.5 s of wall time at the speed-up) after each.
         for bytes in [&loiter, &disarmed] {
             socket.send_to(bytes, stage.daemon).await.expect("sends");
-            tokio::time::sleep(Duration::from_millis(1_500)).await;
-        }
-        for bytes in [&loiter, &disarmed] {
-            if stage.done() {
+            if !stage.flown(6_000).await {
                 return sent;
             }
+        }
+        for bytes in [&loiter, &disarmed] {
             stage.send_as_autopilot(bytes).await;
             sent += 1;
-            tokio::time::sleep(Duration::from_millis(1_500)).await;
+            if !stage.flown(6_000).await {
+                return sent;
+            }
         }
         sent
     })

@@ -225,6 +225,9 @@ pub struct LinkStats {
     /// Connections opened (TCP clients accepted, TCP, serial and file
     /// connections opened or reopened), the first one included; 0 for UDP.
     pub connects: u64,
+    /// Reconnection attempts that failed (a `tcpout` peer not listening, a
+    /// serial port or file not there), each retried after the backoff.
+    pub connect_failures: u64,
     /// Frames that could not be written to the attached tlog.
     pub tlog_errors: u64,
 }
@@ -241,6 +244,7 @@ struct Counters {
     discarded_bytes: AtomicU64,
     drops: AtomicU64,
     connects: AtomicU64,
+    connect_failures: AtomicU64,
     tlog_errors: AtomicU64,
 }
 
@@ -621,6 +625,7 @@ impl Link {
             discarded_bytes: get(&c.discarded_bytes),
             drops: get(&c.drops),
             connects: get(&c.connects),
+            connect_failures: get(&c.connect_failures),
             tlog_errors: get(&c.tlog_errors),
         }
     }
@@ -1050,6 +1055,7 @@ impl Link {
                     return Ok(conn);
                 }
                 Err(e) => {
+                    bump(&self.counters.connect_failures);
                     let failures = self.failures.fetch_add(1, Ordering::Relaxed) + 1;
                     warn!(
                         url = %self.url,

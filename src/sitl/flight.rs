@@ -87,6 +87,10 @@ pub struct FlightOptions {
     /// Vehicle times (s) at which to keep the step's plan and every
     /// predicted scenario, for the paper's figure (c).
     pub snapshot_times: Vec<f64>,
+    /// Shut the daemon down (as Ctrl-C would) this long after the flight
+    /// starts, on the runtime's clock, while the simulator flies on: a
+    /// daemon that goes away mid-flight. `None`: when the simulator ends.
+    pub stop_daemon_after: Option<Duration>,
 }
 
 impl FlightOptions {
@@ -100,6 +104,7 @@ impl FlightOptions {
             transport: Transport::InProcess,
             run: RunOptions::default(),
             snapshot_times: Vec::new(),
+            stop_daemon_after: None,
         }
     }
 }
@@ -132,17 +137,18 @@ pub struct Flight {
     pub snapshots: Vec<crate::sim::Snapshot>,
 }
 
+/// A step kept for a snapshot: its time (s), its plan and the
+/// observations it planned from.
+type Kept = (
+    f64,
+    Vec<crate::model::State>,
+    Vec<crate::control::Observation>,
+);
+
 /// The scenarios of each kept step, predicted again from what the daemon
 /// saw by a controller of the same settings (prediction is a pure function
 /// of the observations, so they are the ones the daemon planned against).
-fn snapshots(
-    config: &Config,
-    kept: Vec<(
-        f64,
-        Vec<crate::model::State>,
-        Vec<crate::control::Observation>,
-    )>,
-) -> Vec<crate::sim::Snapshot> {
+fn snapshots(config: &Config, kept: Vec<Kept>) -> Vec<crate::sim::Snapshot> {
     let Ok(mut c) = daemon::pipeline::controller_for(config) else {
         return Vec::new();
     };
@@ -186,14 +192,8 @@ struct Recorder {
     /// Snapshot instants still wanted, vehicle ms, and the control period.
     wanted: Vec<u64>,
     period_ms: u64,
-    /// (t, plan, observations) at the wanted instants.
-    kept: Mutex<
-        Vec<(
-            f64,
-            Vec<crate::model::State>,
-            Vec<crate::control::Observation>,
-        )>,
-    >,
+    /// The steps kept at the wanted instants.
+    kept: Mutex<Vec<Kept>>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -255,6 +255,7 @@ pub async fn fly(
         transport,
         mut run,
         snapshot_times,
+        stop_daemon_after,
     } = options;
     let config = daemon_config(&config, &sitl.encounter, sitl.autopilot)?;
     let control_period_ms = (config.controller.sample_time_s * 1000.0).round() as u64;
@@ -274,7 +275,15 @@ pub async fn fly(
     sitl.wait_for_daemon.get_or_insert(Duration::from_secs(10));
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let stop = async move {
-        let _ = stop_rx.await;
+        match stop_daemon_after {
+            Some(after) => tokio::select! {
+                _ = stop_rx => {}
+                () = tokio::time::sleep(after) => {}
+            },
+            None => {
+                let _ = stop_rx.await;
+            }
+        }
     };
     let (sim, daemon) = match transport {
         Transport::InProcess => {

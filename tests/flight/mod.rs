@@ -1,12 +1,13 @@
-//! Shared by the end-to-end, lossy-link, fault, authority, stranger, replay
-//! and parameter tests: a daemon in-process on a free loopback UDP port
-//! ([`Daemon`]) and the simulator sending to it ([`fly`]), both run to the
-//! end.
+//! Shared by the tests that talk to the daemon over real UDP (strangers,
+//! signing, parameters, authority, link trust, the mission bound): a daemon
+//! in-process on a free loopback UDP port ([`Daemon`]), its configuration,
+//! and frames to send it on a raw socket. A whole flight of the daemon
+//! against the simulator is `intentcas::sitl::flight` (in-process on a
+//! paused clock, or on loopback UDP), not a harness of the tests.
 #![allow(dead_code)]
 
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::time::{Duration, Instant};
 
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
@@ -16,7 +17,6 @@ use intentcas::daemon::{self, DaemonReport, RunOptions};
 use intentcas::encounter::Encounter;
 use intentcas::link::Link;
 use intentcas::scenarios;
-use intentcas::sitl::{Sitl, SitlOptions, SitlReport};
 
 /// A built-in encounter by name.
 pub fn builtin(name: &str) -> Encounter {
@@ -101,47 +101,6 @@ impl Daemon {
             .await
             .expect("the daemon did not panic")
             .expect("the daemon ran")
-    }
-}
-
-/// One flight: both reports and the wall time it took.
-pub struct Flight {
-    pub sitl: SitlReport,
-    pub daemon: DaemonReport,
-    pub wall: Duration,
-}
-
-/// The daemon (`config`, `run`) on a free port and a simulator of `enc`
-/// sending to it (`sitl` sets its options beyond the encounter and the
-/// address; the clock waits for the daemon), both to the end. The daemon's
-/// task must end cleanly: no panic, no error.
-pub async fn fly(
-    enc: Encounter,
-    config: Config,
-    run: RunOptions,
-    sitl: impl FnOnce(&mut SitlOptions),
-) -> Flight {
-    let autopilot = config.link.autopilot;
-    let d = Daemon::start(config, run).await;
-    let mut options = SitlOptions {
-        autopilot,
-        wait_for_daemon: Some(Duration::from_secs(10)),
-        ..SitlOptions::new(enc, format!("udpout:127.0.0.1:{}", d.port()))
-    };
-    sitl(&mut options);
-    let started = Instant::now();
-    let s = Sitl::bind(options)
-        .await
-        .unwrap()
-        .run(std::future::pending::<()>())
-        .await
-        .expect("the simulator ran");
-    let wall = started.elapsed();
-    let d = d.stop().await;
-    Flight {
-        sitl: s,
-        daemon: d,
-        wall,
     }
 }
 
