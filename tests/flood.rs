@@ -76,7 +76,10 @@ fn a_thousand_aircraft_at_ten_hertz_stay_in_the_table_and_only_the_nearest_enter
                 "at {} ms the MPC got other aircraft than the nearest",
                 f.t_ms
             );
-            assert!(request.solve, "traffic about: the MPC runs");
+            assert!(
+                request.solve,
+                "traffic about: the step predicts and assesses"
+            );
             checked += 1;
         }
     }
@@ -92,8 +95,10 @@ fn a_thousand_aircraft_at_ten_hertz_stay_in_the_table_and_only_the_nearest_enter
     let boundaries: Vec<u64> = f.steps.iter().map(|s| s.t_ms).collect();
     assert_eq!(boundaries, (2..=21).map(|s| s * 1_000).collect::<Vec<_>>());
     assert_eq!(checked, 20);
+    // 2 km away nothing conflicts: every step predicted and assessed the
+    // nearest, and none needed to solve.
     let report = f.pipeline.report();
-    assert_eq!((report.overruns, report.solves), (0, 20));
+    assert_eq!((report.overruns, report.solves), (0, 0));
 }
 
 #[test]
