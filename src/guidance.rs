@@ -852,15 +852,13 @@ impl Guidance {
                     at_ms: t_ms,
                     threats: assessment.conflicts().count(),
                 });
-                self.phase = if mode == Some(FlightMode::Guided) {
-                    Phase::Engaged
-                } else {
-                    Phase::Engaging
-                };
+                // Our hand-back command may already have taken effect
+                // though no heartbeat shows it yet: ask for the guided mode
+                // again and wait for it, so that the mode we handed back to
+                // (ours, not a pilot's) showing next is no stand-down.
+                self.phase = Phase::Engaging;
                 self.request = None;
-                if mode != Some(FlightMode::Guided) {
-                    self.request_mode(FlightMode::Guided, t_ms, out);
-                }
+                self.request_mode(FlightMode::Guided, t_ms, out);
                 return;
             }
             Phase::HandingBack => {

@@ -1006,3 +1006,72 @@ fn a_steps_older_snapshot_does_not_undo_a_newer_heartbeat() {
     g.on_control_step(&pilot, Some(&d), &conflict_assessment(), 3000);
     assert_eq!(g.phase(), Phase::Monitoring);
 }
+
+#[test]
+fn a_conflict_during_the_hand_back_re_engages_and_our_own_auto_is_no_stand_down() {
+    // Found by `evaluate` flying the daemon: handing back, the conflict came
+    // again before the heartbeat showed the AUTO we had asked for; guidance
+    // kept control as if still in GUIDED, then took its own AUTO for a
+    // pilot's and stood down, 23 times in 1 000 encounters.
+    let copter = Autopilot::ArdupilotCopter;
+    let s = settings();
+    let mut g = Guidance::new(s.clone());
+    let d = turning_decision();
+    g.on_control_step(
+        &snapshot(0, copter, mission_mode(copter)),
+        Some(&d),
+        &conflict_assessment(),
+        0,
+    );
+    let mut t = 1000;
+    g.on_control_step(
+        &snapshot(t, copter, guided_mode(copter)),
+        Some(&d),
+        &conflict_assessment(),
+        t,
+    );
+    assert_eq!(g.phase(), Phase::Engaged);
+    for _ in 0..s.clear_steps {
+        t += 1000;
+        g.on_control_step(
+            &snapshot(t, copter, guided_mode(copter)),
+            Some(&d),
+            &Assessment::clear(),
+            t,
+        );
+    }
+    assert_eq!(g.phase(), Phase::HandingBack);
+    // The conflict is back; the heartbeat still shows GUIDED.
+    t += 1000;
+    let out = g.on_control_step(
+        &snapshot(t, copter, guided_mode(copter)),
+        Some(&d),
+        &conflict_assessment(),
+        t,
+    );
+    assert_eq!(
+        out.iter().find_map(set_mode_params).map(|p| p.1),
+        Some(4.0),
+        "GUIDED asked for again"
+    );
+    assert_eq!(g.phase(), Phase::Engaging);
+    // Now the heartbeat shows the AUTO we handed back to: ours, no stand-down.
+    t += 1000;
+    g.on_control_step(
+        &snapshot(t, copter, mission_mode(copter)),
+        Some(&d),
+        &conflict_assessment(),
+        t,
+    );
+    assert!(g.holds_control(), "{:?}", g.phase());
+    assert_eq!(g.counters().stand_downs, 0);
+    t += 1000;
+    let out = g.on_control_step(
+        &snapshot(t, copter, guided_mode(copter)),
+        Some(&d),
+        &conflict_assessment(),
+        t,
+    );
+    assert_eq!(g.phase(), Phase::Engaged);
+    assert_eq!(setpoints(&out).len(), 1);
+}
