@@ -836,9 +836,6 @@ impl Guidance {
         out: &mut Vec<MavMessage>,
     ) {
         let conflict = assessment.conflict() || self.settings.always_on_at(snapshot);
-        let mode = snapshot
-            .autopilot
-            .map(|a| flavour::mode_of(self.flavour, a.custom_mode));
         if conflict {
             self.clear_count = 0;
         } else {

@@ -18,7 +18,8 @@
 //!
 //! Modes ([`FlightMode`]):
 //! - AUTO flies the mission at top speed, each leg a Dubins path from where
-//!   the aircraft is (along its track) to the active waypoint, followed on
+//!   the aircraft is (along its track) to the active waypoint's position, at
+//!   whatever heading it arrives (no firmware constrains it), followed on
 //!   the ground track (a multicopter's velocity shaped at `WPNAV_ACCEL` and
 //!   `WPNAV_JERK`, PX4 `MPC_ACC_HOR` and `MPC_JERK_AUTO`), planned again whenever the active
 //!   waypoint changes or AUTO is entered. A waypoint is reached within
@@ -890,7 +891,15 @@ impl Autopilot {
         self.orbit = None;
         match self.targets.get(self.active).filter(|_| !self.complete) {
             Some(target) => {
-                match DubinsPath::shortest(self.track_state(), *target, self.cruise_radius()) {
+                // To the point, at any arrival heading: neither ArduPilot's
+                // WPNAV / L1 nor PX4's mission navigation constrains the
+                // heading at a waypoint, and a pose target would make an
+                // aircraft handed back beside its waypoint fly a loop.
+                match DubinsPath::to_point(
+                    self.track_state(),
+                    target.position(),
+                    self.cruise_radius(),
+                ) {
                     Ok(path) => self.follower = Some(PathFollower::new(path)),
                     Err(e) => {
                         warn!(error = %e, "sitl: no Dubins path to the waypoint; holding course")
