@@ -156,7 +156,44 @@ fn simulate_json_contract() {
     for key in ["p50", "p99", "max"] {
         assert!(run["solve_ms"][key].as_f64().unwrap() > 0.0);
     }
+    // What the daemon did: it engaged once and handed back.
+    let engagements = run["engagements"].as_array().expect("engagements");
+    assert_eq!(engagements.len(), 1, "{engagements:?}");
+    let (start, end) = (
+        engagements[0]["start_s"].as_f64().unwrap(),
+        engagements[0]["end_s"].as_f64().unwrap(),
+    );
+    assert!(start > 0.0 && end > start, "{engagements:?}");
+    let guided = run["guided_s"].as_f64().unwrap();
+    assert!((guided - (end - start)).abs() < 1e-6, "guided {guided} s");
+    assert_eq!(run["hand_backs"], 1);
+    assert_eq!(run["failsafes"], 0);
     assert!(v["summary"].is_object());
+}
+
+#[test]
+fn simulate_always_on_flies_the_papers_controller() {
+    let v = json(&intentcas(&[
+        "simulate",
+        "paper-crossing",
+        "--policy",
+        "always-on",
+        "--json",
+    ]));
+    let run = &v["runs"][0];
+    let engagements = run["engagements"].as_array().expect("engagements");
+    assert_eq!(engagements.len(), 1, "{engagements:?}");
+    assert!(
+        engagements[0]["start_s"].as_f64().unwrap() < 2.0,
+        "always on engages at the first step: {engagements:?}"
+    );
+    // ... and holds control to the mission's end, where the on-conflict
+    // daemon hands back at 71 s.
+    assert!(
+        engagements[0]["end_s"].as_f64().unwrap() > 100.0,
+        "{engagements:?}"
+    );
+    assert!(run["min_separation_m"].as_f64().unwrap() >= 150.0);
 }
 
 #[test]
