@@ -659,9 +659,9 @@ impl Evaluation {
                 )
             }
         );
-        s.push_str("| variant | LoS | LoS rate | NMAC rate | risk ratio | alert rate | unnecessary alerts | reached | path overhead | time overhead | min sep m | solve p50 / p99 / max ms | fallbacks | slack | guided s (mean) | engagements (mean) | hand-backs | failsafes | stand-downs | ended guided |\n");
+        s.push_str("| variant | LoS | LoS rate | NMAC rate | risk ratio | alert rate | unnecessary alerts | reached | path overhead | time overhead | min sep m | solve p50 / p99 / max ms | fallbacks | slack | guided s (mean) | engagements (mean) | hand-backs | failsafes | stand-downs | ended guided | over budget |\n");
         s.push_str(
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
         );
         let pct = |x: f64| format!("{:.1} %", 100.0 * x);
         let opt = |x: Option<f64>, f: &dyn Fn(f64) -> String| x.map_or("-".to_owned(), f);
