@@ -128,9 +128,11 @@ async fn thirty_percent_loss_both_ways_keeps_rho_and_completes_paper_crossing() 
         assert!((0.25..0.35).contains(&rate), "{way}: {rate:.3} lost");
     }
     // Lost ticks and positions cost a repeat, not the 2 s grace. One miss
-    // is left, at 86 s in AUTO while the daemon only watches, since AUTO
-    // flies each leg to the waypoint's position (issue 11); its cause is not
-    // found yet (README, known limitations). A miss costs the simulator the
+    // is left, at 86 s in AUTO while the daemon only watches (since AUTO
+    // flies each leg to the waypoint's position, issue 11): the repeated
+    // held position is refused as a repeat and not counted as the autopilot
+    // heard, so the daemon declares the link lost and its tick repeats run
+    // out (README, known limitations). A miss costs the simulator the
     // grace, not the aircraft a setpoint.
     assert!(s.lockstep_misses <= 1, "{} misses", s.lockstep_misses);
     assert!(link.position_repeats > 0 && d.cas_tick_repeats > 0);
