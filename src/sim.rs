@@ -1,5 +1,10 @@
-//! Closed-loop simulation in-process (no sockets), for `intentcas simulate`,
-//! the paper's figures and Monte Carlo runs.
+//! The paper's own closed loop: an ideal own aircraft flying the plan's
+//! first input, true intruder states, no daemon. `simulate`, `evaluate` and
+//! `figures` no longer fly it (they fly the daemon, [`crate::sitl::flight`]);
+//! it remains for `simulate --dump-problems` (whose dump needs the
+//! controller's warm start at each step), for `evaluate`'s nominal mission
+//! length, and for tests of the prediction in the world it was designed in.
+//! [`RunResult`] is also the form in which a flight is reported.
 //!
 //! Each step of `t_e`: the controller sees every intruder's true state and the
 //! intent its encounter says it shares, plans, and the own aircraft flies the
