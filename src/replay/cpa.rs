@@ -21,7 +21,7 @@
 //! - reports of different clock epochs (the log's clock stepped back: see
 //!   [`super::tracks`]) are never interpolated between.
 //!
-//! Each track is thus a series of [`Leg`]s on which the aircraft moves at
+//! Each track is thus a series of legs (`Leg`) on which the aircraft moves at
 //! constant velocity. Wherever both aircraft are placed, their relative
 //! motion is linear on the overlap of one leg of each, so the smallest
 //! distance there has a closed form: [`closest_approach`] takes the least
