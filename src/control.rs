@@ -169,7 +169,7 @@ impl Controller {
             self.last_speed = input.v;
             let report = SolveReport {
                 wall_ms: started.elapsed().as_secs_f64() * 1000.0,
-                ..SolveReport::baseline()
+                ..SolveReport::unsolved(crate::mpc::SolveStatus::Optimal)
             };
             return Decision {
                 plan,
@@ -192,13 +192,6 @@ impl Controller {
             report,
             prediction_fallbacks,
         }
-    }
-
-    /// Whether the baseline is avoiding a threat now (`perpendicular` only).
-    pub fn baseline_avoiding(&self) -> bool {
-        self.baseline
-            .as_ref()
-            .is_some_and(Perpendicular::is_avoiding)
     }
 
     /// Fill `self.sets`; returns how many predictions fell back to straight.

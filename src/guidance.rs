@@ -531,7 +531,7 @@ impl Guidance {
                 }
             }
             Phase::Failsafe => {}
-            _ => self.while_holding(snapshot, assessment, t_ms, &mut out),
+            _ => self.while_holding(snapshot, assessment, conflict, t_ms, &mut out),
         }
         // Mode commands, then the setpoint, then advisories: `STATUSTEXT`s
         // go last so that nothing waits behind words for people.
@@ -828,14 +828,16 @@ impl Guidance {
         );
     }
 
+    /// `conflict`: the step's, as [`Guidance::on_control_step`] judged it
+    /// (always, under the always-on policy while the mission goes on).
     fn while_holding(
         &mut self,
         snapshot: &Snapshot,
         assessment: &Assessment,
+        conflict: bool,
         t_ms: u64,
         out: &mut Vec<MavMessage>,
     ) {
-        let conflict = assessment.conflict() || self.settings.always_on_at(snapshot);
         if conflict {
             self.clear_count = 0;
         } else {

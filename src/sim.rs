@@ -181,7 +181,8 @@ pub struct RunResult {
     pub conflict_steps: usize,
     /// Time of the first conflict, s.
     pub first_conflict_s: Option<f64>,
-    /// Steps the perpendicular baseline spent avoiding.
+    /// Steps spent avoiding: in a flight, the control steps flown under
+    /// guided control; in the paper's loop, the perpendicular baseline's.
     pub avoiding_steps: usize,
     /// Stretches under guided control (GUIDED / OFFBOARD), as the
     /// simulator's autopilot flew them; always-on or own-loop runs: none.

@@ -18,7 +18,7 @@
 
 use std::io;
 use std::net::SocketAddr;
-use std::sync::Mutex;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use tokio::sync::mpsc::{UnboundedReceiver, UnboundedSender, unbounded_channel};
 
@@ -30,7 +30,7 @@ pub(crate) struct MemorySocket {
     tx: UnboundedSender<Vec<u8>>,
     rx: tokio::sync::Mutex<UnboundedReceiver<Vec<u8>>>,
     /// Datagrams sent to an address that is not the other end.
-    pub(crate) undeliverable: Mutex<u64>,
+    pub(crate) undeliverable: AtomicU64,
 }
 
 impl MemorySocket {
@@ -46,14 +46,14 @@ impl MemorySocket {
                 remote: b,
                 tx: tx_ab,
                 rx: tokio::sync::Mutex::new(rx_ba),
-                undeliverable: Mutex::new(0),
+                undeliverable: AtomicU64::new(0),
             },
             MemorySocket {
                 local: b,
                 remote: a,
                 tx: tx_ba,
                 rx: tokio::sync::Mutex::new(rx_ab),
-                undeliverable: Mutex::new(0),
+                undeliverable: AtomicU64::new(0),
             },
         )
     }
@@ -69,10 +69,7 @@ impl MemorySocket {
     /// As `UdpSocket::send_to`: a closed other end is a broken pipe.
     pub(crate) fn send_to(&self, bytes: &[u8], to: SocketAddr) -> io::Result<usize> {
         if to != self.remote {
-            *self
-                .undeliverable
-                .lock()
-                .unwrap_or_else(|poisoned| poisoned.into_inner()) += 1;
+            self.undeliverable.fetch_add(1, Ordering::Relaxed);
             return Ok(bytes.len());
         }
         // As UDP: a datagram to a peer that has gone is lost, not an error.
@@ -112,7 +109,7 @@ mod tests {
         let (n, _) = b.recv_from(&mut buf).await.unwrap();
         assert_eq!(&buf[..n], b"two");
         a.send_to(b"x", ([10, 0, 0, 1], 9).into()).unwrap();
-        assert_eq!(*a.undeliverable.lock().unwrap(), 1);
+        assert_eq!(a.undeliverable.load(Ordering::Relaxed), 1);
         drop(a);
         let quiet =
             tokio::time::timeout(std::time::Duration::from_millis(10), b.recv_from(&mut buf));

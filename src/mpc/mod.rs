@@ -283,11 +283,12 @@ pub struct SolveReport {
 }
 
 impl SolveReport {
-    /// The report of a plan that no solver made (the `perpendicular`
-    /// baseline's): optimal by its own rule, no iterations, no cost.
-    pub fn baseline() -> Self {
+    /// A report with `status` and nothing solved yet: no iterations, no
+    /// cost, no rows (where a solve starts, and the `perpendicular`
+    /// baseline's, whose plan no solver made).
+    pub fn unsolved(status: SolveStatus) -> Self {
         Self {
-            status: SolveStatus::Optimal,
+            status,
             scp_iterations: 0,
             clarabel_iterations: 0,
             cost: 0.0,
@@ -553,18 +554,9 @@ impl Mpc {
 
         let unpruned = count_rows(problem, n);
         let mut report = SolveReport {
-            status: SolveStatus::Fallback,
-            scp_iterations: 0,
-            clarabel_iterations: 0,
-            cost: 0.0,
-            min_separation_m: None,
-            wall_ms: 0.0,
-            side: PassSide::Clear,
             starts: 1,
-            separation_rows: 0,
             separation_rows_unpruned: unpruned,
-            fallback: None,
-            interrupted: None,
+            ..SolveReport::unsolved(SolveStatus::Fallback)
         };
 
         let first = self.scp(

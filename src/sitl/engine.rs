@@ -130,19 +130,24 @@ pub(super) struct Engine {
 
 impl Engine {
     pub async fn new(options: SitlOptions) -> Result<Self, SitlError> {
-        options.check()?;
+        // Checked before the link opens: a bad option must not bind a port.
+        let timing = options.check()?;
         let link = Link::open(
             &options.connect_url,
             super::Sitl::link_options(options.signing.clone()),
         )
         .await?;
-        Self::on_link(options, link)
+        Self::build(options, timing, link)
     }
 
     /// The engine on a link already open (an in-process one, see
     /// [`Link::memory_pair`]); `options.connect_url` is then only a label.
     pub fn on_link(options: SitlOptions, link: Link) -> Result<Self, SitlError> {
         let timing = options.check()?;
+        Self::build(options, timing, link)
+    }
+
+    fn build(options: SitlOptions, timing: super::Timing, link: Link) -> Result<Self, SitlError> {
         let encounter = &options.encounter;
         let frame = encounter.local_frame()?;
         let start = encounter.ownship.start_state();

@@ -118,8 +118,6 @@ pub struct StepLog {
     pub solve: Option<SolveReport>,
     /// The conflict assessment found a conflict.
     pub conflict: bool,
-    /// The `perpendicular` baseline was avoiding.
-    pub avoiding: bool,
 }
 
 /// Both sides of a flight.
@@ -208,7 +206,6 @@ impl StepObserver for Recorder {
             t_ms: request.t_ms,
             solve: result.decision.as_ref().map(|d| d.report.clone()),
             conflict: result.assessment.conflict(),
-            avoiding: false,
         };
         lock(&self.steps).push(log);
         if let Some(d) = &result.decision
@@ -277,7 +274,7 @@ pub async fn fly(
         period_ms: control_period_ms.max(1),
         ..Recorder::default()
     });
-    let predictor_config = config.clone();
+    let predictor_config = (!snapshot_times.is_empty()).then(|| config.clone());
     run.observer = Some(recorder.clone());
     // The simulator waits for the daemon's first heartbeat, so that the
     // whole run is lockstepped and the same at any speed-up.
@@ -331,7 +328,9 @@ pub async fn fly(
         steps,
         control_period_ms,
         solve_budget_ms,
-        snapshots: snapshots(&predictor_config, kept),
+        snapshots: predictor_config
+            .map(|c| snapshots(&c, kept))
+            .unwrap_or_default(),
     })
 }
 
